@@ -1,0 +1,110 @@
+"""Command line: ``gebc envelope | verify | plot`` (run ``gebc --help``)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from .errors import GebcError, InputError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="Certified safe flight envelopes of attitude controllers (geometric barrier certificates on SO(3)).")
+
+
+def _fail(err: Exception) -> None:
+    typer.secho(f"error: {err}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(2)
+
+
+@app.command()
+def envelope(
+    scenario: Path = typer.Argument(..., help="scenario TOML file"),
+    out: Path = typer.Option(None, "--out", "-o", help="result directory (default: out/<scenario name>); rerun with the same --out to resume"),
+    algorithm: Optional[str] = typer.Option(None, help="'direct' (default) or 'paper' (Algorithm 1)"),
+    slices: Optional[int] = typer.Option(None, help="number of theta slices N"),
+    delta: Optional[float] = typer.Option(None, help="precision on |Omega| (rad/s)"),
+    jobs: int = typer.Option(1, "--jobs", "-j", help="worker processes deciding slices in parallel"),
+    scheduler: Optional[str] = typer.Option(None, help="Dask scheduler address, to run slices on a cluster"),
+    plot: bool = typer.Option(True, help="also write envelope.png / envelope.svg"),
+    progress: bool = typer.Option(True, help="show a progress bar"),
+) -> None:
+    """Compute the certified safe flight envelope of every controller in SCENARIO."""
+    from dataclasses import replace
+
+    from .config import load_scenario
+    from .envelope import compute_envelope
+
+    try:
+        sc = load_scenario(scenario)
+        changes = {k: v for k, v in {"algorithm": algorithm, "slices": slices, "delta": delta}.items() if v is not None}
+        settings = replace(sc.settings, **changes) if changes else sc.settings
+        out_dir = out or Path("out") / scenario.stem
+        result = compute_envelope(sc.system, sc.barrier, sc.controllers, settings, out_dir=out_dir, jobs=jobs, scheduler=scheduler,
+                                  progress=progress, scenario={"name": sc.name, "path": str(scenario), **sc.source})
+    except (GebcError, ValueError) as err:
+        _fail(err)
+        return
+    typer.echo(result.summary())
+    if plot:
+        result.plot(out_dir / "envelope")
+    typer.echo(f"\nwrote {out_dir / 'envelope.json'}, {out_dir / 'envelope.csv'}" + (f", {out_dir / 'envelope.png'}, {out_dir / 'envelope.svg'}" if plot else ""))
+    typer.echo(f"wall time {result.wall_seconds:.2f} s")
+
+
+@app.command()
+def verify(
+    scenario: Path = typer.Argument(..., help="scenario TOML file"),
+    theta: tuple[float, float] = typer.Option(..., help="attitude error range A B (rad), within [0, pi)"),
+    omega: tuple[float, float] = typer.Option(..., help="|Omega| range VA VB (rad/s)"),
+    controller: Optional[str] = typer.Option(None, help="controller name (default: every controller)"),
+    condition: str = typer.Option("y2", help="condition: y2 (GEBC), y1 (forward invariance), B, Bdot, Bddot"),
+    delta: float = typer.Option(1e-7, help="smallest box width before giving up"),
+    max_boxes: int = typer.Option(3_000_000, help="box budget"),
+) -> None:
+    """Prove CONDITION >= 0 on a region, or refute it with a proven counterexample."""
+    from .conditions import Conditions
+    from .config import load_scenario
+    from .prover import Region, prove
+
+    try:
+        sc = load_scenario(scenario)
+        region = Region(theta[0], theta[1], omega[0], omega[1])
+        ctrls = [sc.controller(controller)] if controller else sc.controllers
+        codes = []
+        for c in ctrls:
+            proof = prove(Conditions(sc.system, c, sc.barrier), region, delta, condition=condition, max_boxes=max_boxes, keep_leaves=False)
+            typer.echo(f"[{c.name}] {proof}")
+            codes.append(0 if proof.verified else (1 if proof.refuted else 3))
+    except (GebcError, ValueError) as err:
+        _fail(err)
+        return
+    raise typer.Exit(max(codes))
+
+
+@app.command("plot")
+def plot_command(
+    result: Path = typer.Argument(..., help="envelope.json (or its directory)"),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="output file stem (default: beside the result)"),
+) -> None:
+    """Plot a saved envelope (PNG and SVG)."""
+    from .results import EnvelopeResult
+
+    try:
+        res = EnvelopeResult.load(result)
+    except (OSError, ValueError, KeyError) as err:
+        _fail(err)
+        return
+    stem = out or (result if result.is_dir() else result.parent) / "envelope"
+    res.plot(stem)
+    typer.echo(res.summary())
+    typer.echo(f"wrote {Path(stem).with_suffix('.png')} and {Path(stem).with_suffix('.svg')}")
+
+
+def main() -> None:  # pragma: no cover
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

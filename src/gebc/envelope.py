@@ -1,0 +1,328 @@
+"""Safe flight envelopes: the paper's Algorithm 1 and a direct branch-and-bound bracket per slice.
+
+A slice is theta in [theta_{n-1}, theta_n] with theta_n = n/N theta_max. Its envelope value is the
+largest V, within delta, such that every state of the slice with |Omega| <= V satisfies the
+conditions of Theorem 1: B >= 0, y1 >= 0 (the forward-invariance cap) and y2 >= 0. Slices are
+decided independently (so in parallel and resumably); the paper's monotone clip
+V_n <= V_{n-1} is applied afterwards.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal, Sequence
+
+import numpy as np
+
+from . import intervals
+from .conditions import Conditions
+from .errors import InputError
+from .evaluators import Program
+from .intervals import Interval
+from .controllers import Controller
+from .model import AttitudeSystem, Barrier, finite_number
+from .parallel import run_tasks
+from .prover import Region, RegionCondition, Witness, prove, split, split_axis
+from .results import ControllerEnvelope, EnvelopeResult, SliceResult, atomic_write
+
+Algorithm = Literal["direct", "paper"]
+
+
+@dataclass(frozen=True)
+class EnvelopeSettings:
+    """Settings of an envelope computation (echoed in every result).
+
+    ``theta_max``: physical attitude limit (default: the safe-set boundary acos(1 - D));
+    ``v_max``: physical rate limit (rad/s); ``grid``: Proposition 2 decomposition of each
+    Algorithm 1 query into (theta pieces, |Omega| pieces); ``max_boxes``: budget per query or
+    per slice; ``box_width``: boxes narrower than this are not split further.
+    """
+
+    slices: int = 40
+    delta: float = 1e-3
+    algorithm: Algorithm = "direct"
+    theta_max: float | None = None
+    v_max: float = 10.0
+    grid: tuple[int, int] = (1, 1)
+    max_boxes: int = 2_000_000
+    box_width: float = 1e-7
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.slices, int) or isinstance(self.slices, bool) or self.slices < 1:
+            raise InputError("algorithm.slices", f"must be a positive integer, got {self.slices!r}")
+        finite_number(self.delta, "algorithm.delta", positive=True)
+        finite_number(self.v_max, "algorithm.v_max", positive=True)
+        if self.algorithm not in ("direct", "paper"):
+            raise InputError("algorithm.name", f"unknown algorithm {self.algorithm!r}", "use 'direct' or 'paper'")
+        if self.theta_max is not None:
+            t = finite_number(self.theta_max, "algorithm.theta_max", positive=True)
+            if t >= math.pi:
+                raise InputError("algorithm.theta_max", f"must be < pi, got {t}")
+        g = tuple(self.grid)
+        if len(g) != 2 or any(not isinstance(k, int) or k < 1 for k in g):
+            raise InputError("algorithm.grid", f"expected two positive integers, got {self.grid!r}")
+        object.__setattr__(self, "grid", g)
+        if not isinstance(self.max_boxes, int) or self.max_boxes < 1:
+            raise InputError("algorithm.max_boxes", f"must be a positive integer, got {self.max_boxes!r}")
+        finite_number(self.box_width, "algorithm.box_width", positive=True)
+
+    def theta_limit(self, barrier: Barrier) -> float:
+        """theta_max, never beyond the safe set (acos(1 - D), rounded down)."""
+        safe = float(np.nextafter(np.nextafter(barrier.theta_safe, 0.0), 0.0))
+        return safe if self.theta_max is None else min(self.theta_max, safe)
+
+    def slice_edges(self, barrier: Barrier) -> np.ndarray:
+        t = self.theta_limit(barrier)
+        return np.array([n / self.slices * t for n in range(self.slices + 1)])
+
+    def as_dict(self) -> dict:
+        d = asdict(self)
+        d["grid"] = list(self.grid)
+        return d
+
+
+def cap_bounds(barrier: Barrier, theta_hi: float) -> tuple[float, float]:
+    """Rigorous enclosure of the forward-invariance cap mu1 (D - 1 + cos b) / sin b at b = theta_hi.
+
+    The cap decreases in theta, so its value at the slice's upper end bounds the whole slice.
+    """
+    if theta_hi <= 0:
+        return math.inf, math.inf
+    (mu1,) = Program([barrier.exact_mu1], []).run(intervals, [])
+    b = Interval(theta_hi)
+    value = mu1 * (intervals.const(barrier.exact_D) - 1.0 + intervals.cos(b)) / intervals.sin(b)
+    return max(0.0, float(value.lo)), max(0.0, float(value.hi))
+
+
+def barrier_holds(barrier: Barrier, theta_hi: float) -> bool:
+    """Rigorously: B = D - 1 + cos theta >= 0 on [0, theta_hi]."""
+    value = intervals.const(barrier.exact_D) - 1.0 + intervals.cos(Interval(theta_hi))
+    return bool(value.lo >= 0)
+
+
+def bracket_slice(rc: RegionCondition, theta_lo: float, theta_hi: float, v_top: float, delta: float, *, max_boxes: int = 2_000_000, box_width: float = 1e-7, batch_size: int = 4096) -> tuple[float, float | None, int, Witness | None]:
+    """Direct envelope of one slice for ``rc`` (y2): one branch and bound over boxes keyed by a
+    rigorous lower bound of their first violating |Omega|.
+
+    Returns ``(v_lo, v_hi, boxes, witness)``: every state with |Omega| <= v_lo satisfies the
+    condition; the witness (at |Omega| = v_hi) violates it; v_hi - v_lo <= delta unless the
+    budget ran out. ``v_hi`` is None when nothing fails below ``v_top`` (then v_lo = v_top).
+    """
+    region = Region(theta_lo, theta_hi, 0.0, v_top)
+    lo, hi = region.initial_boxes()
+    key = np.zeros(len(lo))
+    splittable = np.array([True, True, True, not rc.quadratic, True, True])
+    v_hi, witness, boxes = math.inf, None, 0
+    stuck = math.inf  # smallest key among boxes that cannot be split further
+    while True:
+        ceiling = min(v_hi, v_top)
+        v_lo = min(float(key.min()) if len(key) else ceiling, stuck, ceiling)
+        if ceiling - v_lo <= delta or not len(key) or boxes >= max_boxes:
+            break
+        take = np.argpartition(key, min(batch_size, len(key)) - 1)[:batch_size] if len(key) > batch_size else np.arange(len(key))
+        rest = np.ones(len(key), bool)
+        rest[take] = False
+        b_lo, b_hi = lo[take], hi[take]
+        lo, hi, key = lo[rest], hi[rest], key[rest]
+        boxes += len(b_lo)
+        radius, smear, probe, value = rc.bound_first_violation(b_lo, b_hi, v_top)
+        bad = value.hi < 0
+        if bad.any():
+            i = int(np.argmin(np.where(bad, probe[:, 3], np.inf)))
+            if probe[i, 3] < v_hi:
+                v_hi = float(probe[i, 3])
+                witness = Witness.from_point(probe[i], (value.lo[i], value.hi[i]))
+        keep = radius < min(v_hi, v_top)
+        b_lo, b_hi, radius, smear = b_lo[keep], b_hi[keep], radius[keep], smear[keep]
+        if not len(b_lo):
+            continue
+        tiny = np.all((b_hi - b_lo <= box_width) | ~splittable, axis=1)
+        if tiny.any():
+            stuck = min(stuck, float(radius[tiny].min()))
+            b_lo, b_hi, radius, smear = b_lo[~tiny], b_hi[~tiny], radius[~tiny], smear[~tiny]
+        axis = split_axis(b_lo, b_hi, smear, splittable, box_width)
+        a_lo, a_hi, c_lo, c_hi = split(b_lo, b_hi, axis)
+        lo = np.concatenate([lo, a_lo, c_lo])
+        hi = np.concatenate([hi, a_hi, c_hi])
+        key = np.concatenate([key, radius, radius])
+    return v_lo, (None if math.isinf(v_hi) else v_hi), boxes, witness
+
+
+def decide_slice(conditions: Conditions, rc: RegionCondition, settings: EnvelopeSettings, index: int) -> SliceResult:
+    """Decide slice ``index`` (1-based) with the configured algorithm; raw values, no clip."""
+    edges = settings.slice_edges(conditions.barrier)
+    a, b = float(edges[index - 1]), float(edges[index])
+    start = time.perf_counter()
+    cap_lo, cap_hi = cap_bounds(conditions.barrier, b)
+    if not barrier_holds(conditions.barrier, b):
+        return SliceResult(index, a, b, 0.0, 0.0, cap_lo, "barrier", 0, time.perf_counter() - start)
+    v_top = min(settings.v_max, cap_lo)
+    if settings.algorithm == "direct":
+        v_lo, v_hi, boxes, witness = bracket_slice(rc, a, b, v_top, settings.delta, max_boxes=settings.max_boxes, box_width=settings.box_width)
+        queries, inconclusive = 1, 0
+    else:
+        v_lo, v_hi, boxes, witness, queries, inconclusive = bisect_slice(conditions, rc, a, b, v_top, settings)
+    if v_hi is None and v_lo >= v_top:
+        limit = "cap" if cap_lo <= settings.v_max else "v_max"
+    elif settings.algorithm == "paper":
+        limit = "y2" if inconclusive == 0 else "inconclusive"
+    else:
+        limit = "y2" if v_hi is not None and v_hi - v_lo <= settings.delta * (1 + 1e-9) else "budget"
+    return SliceResult(index, a, b, float(v_lo), v_hi, cap_lo, limit, boxes, time.perf_counter() - start, queries, inconclusive,
+                       witness.as_dict() if witness is not None else None)
+
+
+def check_region(conditions: Conditions, rc: RegionCondition, region: Region, settings: EnvelopeSettings):
+    """Algorithm 1's CheckSat, with Proposition 2's grid: the region holds iff every cell holds."""
+    n_theta, n_v = settings.grid
+    th = np.linspace(region.theta_lo, region.theta_hi, n_theta + 1)
+    vs = np.linspace(region.omega_lo, region.omega_hi, n_v + 1)
+    boxes, last = 0, None
+    for i in range(n_theta):
+        for j in range(n_v):
+            cell = Region(float(th[i]), float(th[i + 1]), float(vs[j]), float(vs[j + 1]))
+            proof = prove(conditions, cell, settings.box_width, compiled=rc, max_boxes=settings.max_boxes, keep_leaves=False)
+            boxes += proof.statistics.boxes
+            last = proof
+            if not proof.verified:
+                return proof, boxes
+    return last, boxes
+
+
+def bisect_slice(conditions: Conditions, rc: RegionCondition, a: float, b: float, v_top: float, settings: EnvelopeSettings):
+    """Algorithm 1 on one slice: bisection on V with the prover as CheckSat.
+
+    Once [0, V_min] is proven only the shell [V_min, V] is checked. A failed check that was
+    Refuted gives a proven upper bound; Inconclusive checks count as failures (conservative).
+    """
+    boxes = queries = inconclusive = 0
+    v_min, v_fail, witness = 0.0, None, None
+    proof, n = check_region(conditions, rc, Region(a, b, 0.0, v_top), settings)
+    boxes, queries = boxes + n, queries + 1
+    if proof.verified:
+        return v_top, None, boxes, None, queries, 0
+    upper = v_top
+    if proof.refuted:
+        v_fail, witness = proof.witness.omega_norm, proof.witness
+    else:
+        inconclusive += 1
+    while upper - v_min > settings.delta:
+        mid = 0.5 * (v_min + upper)
+        proof, n = check_region(conditions, rc, Region(a, b, v_min, mid), settings)
+        boxes, queries = boxes + n, queries + 1
+        if proof.verified:
+            v_min = mid
+        else:
+            upper = mid
+            if proof.refuted:
+                if v_fail is None or proof.witness.omega_norm < v_fail:
+                    v_fail, witness = proof.witness.omega_norm, proof.witness
+            else:
+                inconclusive += 1
+    return v_min, v_fail, boxes, witness, queries, inconclusive
+
+
+def apply_monotone_clip(slices: list[SliceResult], v_max: float) -> None:
+    """The paper's clip: V_n = min(v_lo_n, V_{n-1}) with V_0 = v_max (in place)."""
+    last = v_max
+    for s in sorted(slices, key=lambda s: s.index):
+        s.value = min(s.v_lo, last)
+        last = s.value
+
+
+@dataclass
+class EnvelopeJob:
+    """Everything one controller's slices need; compiled once, shared by forked workers."""
+
+    conditions: Conditions
+    settings: EnvelopeSettings
+
+    def __post_init__(self) -> None:
+        self.compiled = RegionCondition(self.conditions, "y2")
+
+
+_JOBS: dict[str, EnvelopeJob] = {}
+
+
+def _slice_task(name: str, index: int, job: EnvelopeJob | None = None) -> SliceResult:
+    job = job if job is not None else _JOBS[name]
+    return decide_slice(job.conditions, job.compiled, job.settings, index)
+
+
+def compute_envelope(
+    system: AttitudeSystem,
+    barrier: Barrier,
+    controllers: Sequence[Controller],
+    settings: EnvelopeSettings = EnvelopeSettings(),
+    *,
+    out_dir: str | os.PathLike | None = None,
+    jobs: int = 1,
+    scheduler: str | None = None,
+    progress: bool = True,
+    scenario: dict | None = None,
+) -> EnvelopeResult:
+    """Safe flight envelopes of ``controllers``, one slice at a time, in parallel if ``jobs > 1``.
+
+    With ``out_dir`` every finished slice is written to ``out_dir/slices/`` at once, and a run
+    started again with the same ``out_dir`` (and the same scenario and settings) resumes from
+    the finished slices; ``envelope.json`` and ``envelope.csv`` are written at the end.
+    """
+    from tqdm.auto import tqdm
+
+    names = [c.name for c in controllers]
+    if len(set(names)) != len(names):
+        raise InputError("controllers", f"controller names must be unique, got {names}")
+    scenario = scenario or {}
+    fingerprint = json.dumps({"scenario": scenario, "settings": settings.as_dict(), "controllers": [(c.name, c.output, c.parameters) for c in controllers],
+                              "system": [system.J, system.uncertainty.kind, system.uncertainty.values],
+                              "barrier": [barrier.D, barrier.lambda1, barrier.lambda2, barrier.cap_mu1]}, sort_keys=True, default=str)
+    done: dict[tuple[str, int], SliceResult] = {}
+    slice_dir = None
+    if out_dir is not None:
+        slice_dir = Path(out_dir) / "slices"
+        slice_dir.mkdir(parents=True, exist_ok=True)
+        stamp = Path(out_dir) / "run.json"
+        if stamp.exists() and stamp.read_text() != fingerprint:
+            raise InputError("out", f"{out_dir} holds slices of a different scenario or settings", "choose another --out directory or delete it")
+        atomic_write(stamp, fingerprint)
+        for f in slice_dir.glob("*.json"):
+            d = json.loads(f.read_text())
+            done[(d.pop("controller"), d["index"])] = SliceResult(**d)
+    start = time.perf_counter()
+    for c in controllers:
+        _JOBS[c.name] = EnvelopeJob(Conditions(system, c, barrier), settings)
+    todo = [(c.name, n) for c in controllers for n in range(1, settings.slices + 1) if (c.name, n) not in done]
+    if scheduler is not None:
+        todo = [(name, n, _JOBS[name]) for name, n in todo]
+    bar = tqdm(total=len(names) * settings.slices, initial=len(done), desc="slices", unit="slice", disable=not progress)
+    try:
+        for args, result in run_tasks(_slice_task, todo, jobs=jobs, scheduler=scheduler):
+            name = args[0]
+            done[(name, result.index)] = result
+            if slice_dir is not None:
+                atomic_write(slice_dir / f"{_safe(name)}-{result.index:04d}.json", json.dumps({"controller": name, **result.as_dict()}))
+            bar.update(1)
+    finally:
+        bar.close()
+        for name in names:
+            _JOBS.pop(name, None)
+    envelopes = []
+    for c in controllers:
+        slices = [done[(c.name, n)] for n in range(1, settings.slices + 1)]
+        apply_monotone_clip(slices, settings.v_max)
+        envelopes.append(ControllerEnvelope(c.name, c.output, c.parameters, slices))
+    barrier_info = {"D": barrier.D, "lambda1": barrier.lambda1, "lambda2": barrier.lambda2, "cap_mu1": barrier.cap_mu1,
+                    "mu1": barrier.mu1, "mu2": barrier.mu2, "theta_safe": barrier.theta_safe}
+    result = EnvelopeResult(scenario, settings.as_dict(), barrier_info, envelopes, wall_seconds=time.perf_counter() - start)
+    if out_dir is not None:
+        result.save(out_dir)
+    return result
+
+
+def _safe(name: str) -> str:
+    return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in name)

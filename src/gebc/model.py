@@ -1,0 +1,217 @@
+"""The verified system: rigid-body attitude dynamics with bounded uncertainty, and the barrier.
+
+All parameters are stored as floats and also exposed exactly (``sympy.Rational`` of the binary
+value), so derived constants such as ``J^-1`` or ``mu1`` are enclosed rigorously downstream.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal, Sequence
+
+import numpy as np
+import sympy as sp
+
+from .errors import InputError
+
+UncertaintyKind = Literal["none", "box", "ball", "vector"]
+
+
+def finite_number(value: object, name: str, *, positive: bool = False) -> float:
+    """``value`` as a finite float, or an :class:`InputError` naming ``name``."""
+    try:
+        x = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise InputError(name, f"expected a number, got {value!r}") from None
+    if not math.isfinite(x):
+        raise InputError(name, f"must be finite, got {x}", "NaN and inf are not allowed")
+    if positive and x <= 0:
+        raise InputError(name, f"must be > 0, got {x}")
+    return x
+
+
+def finite_vector(value: object, name: str, length: int = 3, *, nonnegative: bool = False) -> tuple[float, ...]:
+    """``value`` as a tuple of ``length`` finite floats."""
+    try:
+        items = list(value)  # type: ignore[call-overload]
+    except TypeError:
+        raise InputError(name, f"expected a list of {length} numbers, got {value!r}") from None
+    if len(items) != length:
+        raise InputError(name, f"expected {length} numbers, got {len(items)}")
+    out = tuple(finite_number(v, f"{name}[{i}]") for i, v in enumerate(items))
+    if nonnegative and any(v < 0 for v in out):
+        raise InputError(name, f"entries must be >= 0, got {out}")
+    return out
+
+
+def exact(x: float) -> sp.Rational:
+    """The exact rational value of a float (no decimal rounding is assumed)."""
+    return sp.Rational(x)
+
+
+@dataclass(frozen=True)
+class Uncertainty:
+    """Bounded model uncertainty, as ``d = J^-1 Delta`` (an angular acceleration, rad/s^2).
+
+    ``box``: |d_i| <= bounds_i; ``ball``: |d| <= radius; ``vector``: d fixed; ``none``: d = 0.
+    """
+
+    kind: UncertaintyKind = "none"
+    values: tuple[float, ...] = ()
+
+    @classmethod
+    def none(cls) -> "Uncertainty":
+        return cls("none", ())
+
+    @classmethod
+    def box(cls, bounds: Sequence[float] | float) -> "Uncertainty":
+        if isinstance(bounds, (int, float)):
+            bounds = (bounds,) * 3
+        return cls("box", finite_vector(bounds, "uncertainty.bounds", nonnegative=True))
+
+    @classmethod
+    def ball(cls, radius: float) -> "Uncertainty":
+        r = finite_number(radius, "uncertainty.radius")
+        if r < 0:
+            raise InputError("uncertainty.radius", f"must be >= 0, got {r}")
+        return cls("ball", (r,))
+
+    @classmethod
+    def vector(cls, d: Sequence[float]) -> "Uncertainty":
+        return cls("vector", finite_vector(d, "uncertainty.vector"))
+
+    def worst_case(self, s: sp.Expr, xi: sp.Matrix) -> sp.Expr:
+        """min over the set of ``-s xi.d`` (s = sin theta >= 0), in closed form (MATH.md)."""
+        if self.kind == "none":
+            return sp.Integer(0)
+        if self.kind == "box":
+            return -s * sum(exact(b) * sp.Abs(xi[i]) for i, b in enumerate(self.values))
+        if self.kind == "ball":
+            # |xi| = 1 on the sphere, so the worst case of -s xi.d is -r s.
+            return -s * exact(self.values[0])
+        return -s * sum(exact(d) * xi[i] for i, d in enumerate(self.values))
+
+    def describe(self) -> str:
+        if self.kind == "none":
+            return "none"
+        if self.kind == "ball":
+            return f"ball |d| <= {self.values[0]} rad/s^2"
+        return f"{self.kind} {list(self.values)} rad/s^2"
+
+
+@dataclass(frozen=True)
+class AttitudeSystem:
+    """Rigid body ``J Omegadot = J Omega x Omega + tau + Delta`` with SPD inertia ``J`` (kg m^2)."""
+
+    J: tuple[tuple[float, ...], ...]
+    uncertainty: Uncertainty = field(default_factory=Uncertainty.none)
+
+    def __init__(self, J: object, uncertainty: Uncertainty | None = None):
+        arr = np.asarray(J, dtype=object)
+        if arr.shape == (3,):
+            arr = np.diag(arr)
+        if arr.shape != (3, 3):
+            raise InputError("system.J", f"expected a 3x3 matrix or 3 diagonal entries, got shape {arr.shape}")
+        vals = np.array([[finite_number(arr[i, j], f"system.J[{i}][{j}]") for j in range(3)] for i in range(3)])
+        if not np.array_equal(vals, vals.T):
+            raise InputError("system.J", "inertia must be symmetric", "give J[i][j] == J[j][i]")
+        try:
+            np.linalg.cholesky(vals)
+            ok = bool(np.all(np.linalg.eigvalsh(vals) > 0))
+        except np.linalg.LinAlgError:
+            ok = False
+        if not ok:
+            raise InputError(
+                "system.J",
+                f"inertia must be positive definite, eigenvalues {np.linalg.eigvalsh(vals).tolist()}",
+                "all principal moments must be > 0",
+            )
+        object.__setattr__(self, "J", tuple(tuple(float(x) for x in row) for row in vals))
+        object.__setattr__(self, "uncertainty", uncertainty or Uncertainty.none())
+
+    @property
+    def J_array(self) -> np.ndarray:
+        return np.array(self.J)
+
+    @property
+    def J_exact(self) -> sp.Matrix:
+        return sp.Matrix(3, 3, lambda i, j: exact(self.J[i][j]))
+
+
+RootChoice = Literal["larger", "smaller", "paper"]
+
+
+@dataclass(frozen=True)
+class Barrier:
+    """``B = D - (1 - cos theta)`` with GEBC gains ``s^2 + lambda2 s + lambda1 = (s + mu1)(s + mu2)``.
+
+    ``cap_mu1`` chooses the ``mu1`` of the forward-invariance cap
+    ``|Omega| <= mu1 (D - 1 + cos theta) / sin theta``: ``"larger"`` root (default, least
+    conservative), ``"smaller"`` root, or ``"paper"`` (Algorithm 1 line 4 as printed, mu1 = 1).
+    """
+
+    D: float
+    lambda1: float
+    lambda2: float
+    cap_mu1: RootChoice = "larger"
+
+    def __post_init__(self) -> None:
+        D = finite_number(self.D, "barrier.D")
+        if not 0 < D < 2:
+            raise InputError("barrier.D", f"must lie in (0, 2), got {D}", "D = 1 - cos(theta_safe); D >= 2 would make the whole of SO(3) safe")
+        l1 = finite_number(self.lambda1, "barrier.lambda1", positive=True)
+        l2 = finite_number(self.lambda2, "barrier.lambda2", positive=True)
+        if l2 * l2 < 4 * l1:
+            raise InputError(
+                "barrier.lambda2",
+                f"s^2 + {l2} s + {l1} has complex roots (lambda2^2 = {l2 * l2} < 4 lambda1 = {4 * l1})",
+                f"choose lambda2 >= 2 sqrt(lambda1) = {2 * math.sqrt(l1):.6g}",
+            )
+        if self.cap_mu1 not in ("larger", "smaller", "paper"):
+            raise InputError("barrier.cap_mu1", f"unknown choice {self.cap_mu1!r}", "use 'larger', 'smaller' or 'paper'")
+        object.__setattr__(self, "D", D)
+        object.__setattr__(self, "lambda1", l1)
+        object.__setattr__(self, "lambda2", l2)
+
+    # exact symbolic parameters -------------------------------------------------------------
+    @property
+    def exact_D(self) -> sp.Rational:
+        return exact(self.D)
+
+    @property
+    def exact_roots(self) -> tuple[sp.Expr, sp.Expr]:
+        """(larger, smaller) roots mu of ``(s + mu1)(s + mu2)``, exactly."""
+        l1, l2 = exact(self.lambda1), exact(self.lambda2)
+        root = sp.sqrt(l2**2 - 4 * l1)
+        return (l2 + root) / 2, (l2 - root) / 2
+
+    @property
+    def exact_mu1(self) -> sp.Expr:
+        """The ``mu1`` used in ``y1 = Bdot + mu1 B`` and in the cap."""
+        if self.cap_mu1 == "paper":
+            return sp.Integer(1)
+        larger, smaller = self.exact_roots
+        return larger if self.cap_mu1 == "larger" else smaller
+
+    @property
+    def mu1(self) -> float:
+        return float(self.exact_mu1)
+
+    @property
+    def mu2(self) -> float:
+        """The other root (for ``paper`` the factorization is not used: mu2 = lambda2 - larger root)."""
+        larger, smaller = self.exact_roots
+        return float(smaller if self.cap_mu1 == "larger" else larger)
+
+    @property
+    def theta_safe(self) -> float:
+        """Safe-set boundary ``acos(1 - D)``: B >= 0 iff theta <= theta_safe."""
+        return math.acos(1.0 - self.D)
+
+    def cap(self, theta: np.ndarray | float) -> np.ndarray | float:
+        """Forward-invariance cap ``mu1 (D - 1 + cos theta) / sin theta`` (float, not rigorous)."""
+        theta = np.asarray(theta, dtype=float)
+        with np.errstate(divide="ignore"):
+            out = self.mu1 * (self.D - 1.0 + np.cos(theta)) / np.sin(theta)
+        return np.where(theta > 0, out, np.inf)

@@ -1,0 +1,56 @@
+"""Run independent tasks serially, in local worker processes, or on a Dask cluster.
+
+Tasks are ``(function, args)`` pairs with module-level functions. Local processes are forked, so
+state prepared in the parent before :func:`run_tasks` (compiled conditions, closures) is
+inherited without pickling; a Dask cluster receives the arguments by cloudpickle instead.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from typing import Any, Callable, Iterable, Iterator
+
+from .errors import InputError
+
+
+def run_tasks(function: Callable[..., Any], tasks: Iterable[tuple], *, jobs: int = 1, scheduler: str | None = None) -> Iterator[tuple[tuple, Any]]:
+    """Yield ``(args, function(*args))`` as tasks finish (any order).
+
+    ``jobs``: local worker processes (1 = in this process). ``scheduler``: address of a Dask
+    scheduler (``tcp://host:8786``) to run on a cluster instead (needs ``gebc[distributed]``).
+    """
+    tasks = list(tasks)
+    if scheduler is not None:
+        yield from _run_dask(function, tasks, scheduler)
+        return
+    if not isinstance(jobs, int) or jobs < 1:
+        raise InputError("jobs", f"must be a positive integer, got {jobs!r}")
+    if jobs == 1 or len(tasks) <= 1:
+        for args in tasks:
+            yield args, function(*args)
+        return
+    context = multiprocessing.get_context("fork")
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=context) as pool:
+        pending = {pool.submit(function, *args): args for args in tasks}
+        try:
+            while pending:
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for future in done:
+                    args = pending.pop(future)
+                    yield args, future.result()
+        except BaseException:
+            for future in pending:
+                future.cancel()
+            raise
+
+
+def _run_dask(function: Callable[..., Any], tasks: list[tuple], scheduler: str) -> Iterator[tuple[tuple, Any]]:
+    try:
+        from dask.distributed import Client, as_completed
+    except ImportError:  # pragma: no cover - optional extra
+        raise InputError("scheduler", "Dask is not installed", "pip install 'gebc[distributed]'") from None
+    with Client(scheduler) as client:
+        futures = {client.submit(function, *args, pure=False): args for args in tasks}
+        for future in as_completed(futures):
+            yield futures[future], future.result()

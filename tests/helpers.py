@@ -1,0 +1,41 @@
+"""Shared test fixtures: random states, the paper's model, a closed-loop simulator."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+from gebc import so3
+from gebc.conditions import Conditions
+from gebc.model import AttitudeSystem, Barrier, Uncertainty
+
+PAPER_J = (0.000906, 0.001242, 0.002054)
+NONDIAGONAL_J = ((0.0011, 0.0001, -0.00005), (0.0001, 0.0013, 0.00002), (-0.00005, 0.00002, 0.002))
+
+
+def paper_barrier(**kw) -> Barrier:
+    return Barrier(D=0.234, lambda1=20.0, lambda2=12.0, **kw)
+
+
+def random_unit(rng: np.random.Generator, n: int) -> np.ndarray:
+    v = rng.normal(size=(n, 3))
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def simulate(conditions: Conditions, d: np.ndarray, R0: np.ndarray, W0: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+    """Integrate Rdot = R hat(W), J Wdot = J W x W + tau + J d to time t (negative allowed)."""
+    J = conditions.system.J_array
+    Jinv = np.linalg.inv(J)
+    ctrl = conditions.controller
+
+    def rhs(_t, y):
+        R = y[:9].reshape(3, 3)
+        W = y[9:]
+        u = ctrl(R, W)
+        tau = u if ctrl.output == "torque" else J @ u
+        Wdot = Jinv @ (np.cross(J @ W, W) + tau) + d
+        return np.concatenate([(R @ so3.hat(W)).ravel(), Wdot])
+
+    sol = solve_ivp(rhs, (0.0, t), np.concatenate([R0.ravel(), W0]), method="DOP853", rtol=1e-13, atol=1e-14)
+    y = sol.y[:, -1]
+    return y[:9].reshape(3, 3), y[9:]
