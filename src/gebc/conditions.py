@@ -53,13 +53,18 @@ class Conditions:
         applied = Jinv * u if self.controller.output == "torque" else u
         return Jinv * (J * Omega).cross(Omega) + applied
 
-    def expressions(self, theta: sp.Expr, xi: sp.Matrix, Omega: sp.Matrix, omega_sq: sp.Expr) -> dict[str, sp.Expr]:
-        """B, Bdot, Bddot (worst case over the uncertainty), y1, y2."""
+    def expressions(self, theta: sp.Expr, xi: sp.Matrix, Omega: sp.Matrix, omega_sq: sp.Expr, xi_dot_omega: sp.Expr | None = None) -> dict[str, sp.Expr]:
+        """B, Bdot, Bddot (worst case over the uncertainty), y1, y2.
+
+        ``omega_sq`` (and optionally ``xi_dot_omega``) let a caller whose coordinates make
+        |Omega|^2 and xi.Omega simple pass those forms instead of the expanded products.
+        """
         c, s = sp.cos(theta), sp.sin(theta)
         D = self.barrier.exact_D
         l1, l2 = sp.Rational(self.barrier.lambda1), sp.Rational(self.barrier.lambda2)
         R = rodrigues(c, s, xi)
-        xi_dot_omega = (xi.T * Omega)[0]
+        if xi_dot_omega is None:
+            xi_dot_omega = (xi.T * Omega)[0]
         Omegadot = self.angular_acceleration(R, Omega)
         B = D - (1 - c)
         Bdot = -s * xi_dot_omega

@@ -27,7 +27,7 @@ from .intervals import Interval
 from .controllers import Controller
 from .model import AttitudeSystem, Barrier, finite_number
 from .parallel import run_tasks
-from .prover import Region, RegionCondition, Witness, prove, split, split_axis
+from .prover import CompiledCondition, Region, Witness, compile_condition, prove, split, split_axis
 from .results import ControllerEnvelope, EnvelopeResult, SliceResult, atomic_write
 
 Algorithm = Literal["direct", "paper"]
@@ -105,18 +105,18 @@ def barrier_holds(barrier: Barrier, theta_hi: float) -> bool:
     return bool(value.lo >= 0)
 
 
-def bracket_slice(rc: RegionCondition, theta_lo: float, theta_hi: float, v_top: float, delta: float, *, max_boxes: int = 2_000_000, box_width: float = 1e-7, batch_size: int = 4096) -> tuple[float, float | None, int, Witness | None]:
-    """Direct envelope of one slice for ``rc`` (y2): one branch and bound over boxes keyed by a
-    rigorous lower bound of their first violating |Omega|.
+def bracket_slice(cond: CompiledCondition, theta_lo: float, theta_hi: float, v_top: float, delta: float, *, max_boxes: int = 2_000_000, box_width: float = 1e-7, batch_size: int = 4096) -> tuple[float, float | None, int, Witness | None]:
+    """Direct envelope of one slice: one branch and bound over boxes keyed by a rigorous lower
+    bound of their first failing |Omega|, always refining the boxes with the smallest key.
 
-    Returns ``(v_lo, v_hi, boxes, witness)``: every state with |Omega| <= v_lo satisfies the
-    condition; the witness (at |Omega| = v_hi) violates it; v_hi - v_lo <= delta unless the
-    budget ran out. ``v_hi`` is None when nothing fails below ``v_top`` (then v_lo = v_top).
+    Returns ``(v_lo, v_hi, boxes, witness)``: every state of the slice with |Omega| <= v_lo
+    satisfies the condition; the witness (at |Omega| = v_hi) violates it; v_hi - v_lo <= delta
+    unless the budget ran out. ``v_hi`` is None when nothing fails below ``v_top`` (then
+    v_lo = v_top).
     """
-    region = Region(theta_lo, theta_hi, 0.0, v_top)
-    lo, hi = region.initial_boxes()
+    lo, hi = cond.initial_boxes(Region(theta_lo, theta_hi, 0.0, v_top))
     key = np.zeros(len(lo))
-    splittable = np.array([True, True, True, not rc.quadratic, True, True])
+    splittable = np.ones(cond.dim, bool)
     v_hi, witness, boxes = math.inf, None, 0
     stuck = math.inf  # smallest key among boxes that cannot be split further
     while True:
@@ -124,19 +124,24 @@ def bracket_slice(rc: RegionCondition, theta_lo: float, theta_hi: float, v_top: 
         v_lo = min(float(key.min()) if len(key) else ceiling, stuck, ceiling)
         if ceiling - v_lo <= delta or not len(key) or boxes >= max_boxes:
             break
-        take = np.argpartition(key, min(batch_size, len(key)) - 1)[:batch_size] if len(key) > batch_size else np.arange(len(key))
-        rest = np.ones(len(key), bool)
-        rest[take] = False
-        b_lo, b_hi = lo[take], hi[take]
-        lo, hi, key = lo[rest], hi[rest], key[rest]
+        if len(key) > batch_size:
+            take = np.argpartition(key, batch_size - 1)[:batch_size]
+            rest = np.ones(len(key), bool)
+            rest[take] = False
+            b_lo, b_hi = lo[take], hi[take]
+            lo, hi, key = lo[rest], hi[rest], key[rest]
+        else:
+            b_lo, b_hi = lo, hi
+            lo, hi, key = lo[:0], hi[:0], key[:0]
         boxes += len(b_lo)
-        radius, smear, probe, value = rc.bound_first_violation(b_lo, b_hi, v_top)
+        radius, smear, probe, value = cond.first_violation(b_lo, b_hi, v_top)
         bad = value.hi < 0
         if bad.any():
-            i = int(np.argmin(np.where(bad, probe[:, 3], np.inf)))
-            if probe[i, 3] < v_hi:
-                v_hi = float(probe[i, 3])
-                witness = Witness.from_point(probe[i], (value.lo[i], value.hi[i]))
+            r = cond.probe_radius(probe)
+            i = int(np.argmin(np.where(bad, r, np.inf)))
+            if r[i] < v_hi:
+                v_hi = float(r[i])
+                witness = Witness.from_probe(cond, probe[i], (value.lo[i], value.hi[i]))
         keep = radius < min(v_hi, v_top)
         b_lo, b_hi, radius, smear = b_lo[keep], b_hi[keep], radius[keep], smear[keep]
         if not len(b_lo):
@@ -145,15 +150,14 @@ def bracket_slice(rc: RegionCondition, theta_lo: float, theta_hi: float, v_top: 
         if tiny.any():
             stuck = min(stuck, float(radius[tiny].min()))
             b_lo, b_hi, radius, smear = b_lo[~tiny], b_hi[~tiny], radius[~tiny], smear[~tiny]
-        axis = split_axis(b_lo, b_hi, smear, splittable, box_width)
-        a_lo, a_hi, c_lo, c_hi = split(b_lo, b_hi, axis)
+        a_lo, a_hi, c_lo, c_hi = split(b_lo, b_hi, split_axis(b_lo, b_hi, smear, splittable, box_width))
         lo = np.concatenate([lo, a_lo, c_lo])
         hi = np.concatenate([hi, a_hi, c_hi])
         key = np.concatenate([key, radius, radius])
     return v_lo, (None if math.isinf(v_hi) else v_hi), boxes, witness
 
 
-def decide_slice(conditions: Conditions, rc: RegionCondition, settings: EnvelopeSettings, index: int) -> SliceResult:
+def decide_slice(conditions: Conditions, rc: CompiledCondition, settings: EnvelopeSettings, index: int) -> SliceResult:
     """Decide slice ``index`` (1-based) with the configured algorithm; raw values, no clip."""
     edges = settings.slice_edges(conditions.barrier)
     a, b = float(edges[index - 1]), float(edges[index])
@@ -177,7 +181,7 @@ def decide_slice(conditions: Conditions, rc: RegionCondition, settings: Envelope
                        witness.as_dict() if witness is not None else None)
 
 
-def check_region(conditions: Conditions, rc: RegionCondition, region: Region, settings: EnvelopeSettings):
+def check_region(conditions: Conditions, rc: CompiledCondition, region: Region, settings: EnvelopeSettings):
     """Algorithm 1's CheckSat, with Proposition 2's grid: the region holds iff every cell holds."""
     n_theta, n_v = settings.grid
     th = np.linspace(region.theta_lo, region.theta_hi, n_theta + 1)
@@ -194,7 +198,7 @@ def check_region(conditions: Conditions, rc: RegionCondition, region: Region, se
     return last, boxes
 
 
-def bisect_slice(conditions: Conditions, rc: RegionCondition, a: float, b: float, v_top: float, settings: EnvelopeSettings):
+def bisect_slice(conditions: Conditions, rc: CompiledCondition, a: float, b: float, v_top: float, settings: EnvelopeSettings):
     """Algorithm 1 on one slice: bisection on V with the prover as CheckSat.
 
     Once [0, V_min] is proven only the shell [V_min, V] is checked. A failed check that was
@@ -243,7 +247,7 @@ class EnvelopeJob:
     settings: EnvelopeSettings
 
     def __post_init__(self) -> None:
-        self.compiled = RegionCondition(self.conditions, "y2")
+        self.compiled = compile_condition(self.conditions, "y2")
 
 
 _JOBS: dict[str, EnvelopeJob] = {}

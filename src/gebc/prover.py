@@ -1,14 +1,24 @@
 """Batched branch and bound: prove ``condition >= 0`` over a region, or refute it with a proven witness.
 
-Coordinates. A region is theta in [a, b] x unit xi x shell Va <= |Omega| <= Vb. The prover works
-on 6-D boxes ``x = (theta, polar_xi, azimuth_xi, r, polar_w, azimuth_w)`` with
-``xi = u(polar_xi, azimuth_xi)``, ``Omega = r u(polar_w, azimuth_w)`` and
-``u(p, a) = (sin p cos a, sin p sin a, cos p)``: the sphere and the shell are exact, no pruning.
+A region is theta in [a, b] x unit xi x shell Va <= |Omega| <= Vb. Boxes are processed in large
+numpy batches; per batch the condition is enclosed (natural interval extension and mean-value
+form from forward-mode interval gradients, the tighter kept), proven boxes are dropped, a probe
+point per box is tested rigorously as a counterexample, and the rest are split along the
+coordinate of largest smear (|gradient| x width).
 
-Per batch (thousands of boxes in one numpy step): enclose the condition with the natural
-interval extension and the mean-value form (interval gradient by forward-mode AD), keep the
-tighter lower bound, drop proven boxes, test box centres rigorously for a counterexample, and
-split the rest along the coordinate of largest smear (|gradient| x width).
+Two ways of covering a region, chosen per condition by :func:`compile_condition`:
+
+* :class:`QuadraticCondition` -- conditions that are quadratic in Omega (every PD-type law:
+  ``y = Omega^T M Omega + g.Omega + c0`` with M, g, c0 functions of (theta, xi)). The direction
+  and size of Omega are eliminated exactly by the S-lemma dual bound: for any mu with
+  ``M - mu I`` positive definite, ``y >= mu |Omega|^2 + F`` with
+  ``F = c0 - g^T (M - mu I)^-1 g / 4``; the best mu (found numerically at each box centre, then
+  checked rigorously over the box) makes the bound exact at the centre. Boxes are 3-D:
+  (theta, polar, azimuth) of ``xi = (sin p cos a, sin p sin a, cos p)``.
+* :class:`GenericCondition` -- anything else: 6-D boxes
+  (theta, polar, azimuth, r, polar_w, azimuth_w) with ``Omega = r u(polar_w, azimuth_w)``.
+
+Both charts make the sphere and the shell exact (no pruning).
 """
 
 from __future__ import annotations
@@ -17,8 +27,6 @@ import math
 import time
 from dataclasses import dataclass, field
 from enum import Enum
-from functools import cached_property
-from typing import Callable
 
 import numpy as np
 import sympy as sp
@@ -30,8 +38,9 @@ from .evaluators import FLOATS, Program
 from .intervals import Interval
 from .model import finite_number
 
-COORDINATES = ("theta", "polar_xi", "azimuth_xi", "r", "polar_w", "azimuth_w")
-_X = sp.symbols("x0:6", real=True)
+_T, _P, _A = sp.symbols("theta polar azimuth", real=True)
+_R, _PW, _AW = sp.symbols("r polar_w azimuth_w", real=True)
+_W = sp.symbols("w1:4", real=True)
 
 
 class Status(str, Enum):
@@ -68,180 +77,57 @@ class Region:
         for name, v in zip(("theta_lo", "theta_hi", "omega_lo", "omega_hi"), (a, b, va, vb)):
             object.__setattr__(self, name, v)
 
-    def initial_boxes(self, polar_pieces: int = 4, azimuth_pieces: int = 8) -> tuple[np.ndarray, np.ndarray]:
-        """A first cover of the region by 6-D boxes (directions pre-split into a few charts)."""
-        p = np.linspace(0.0, math.pi, polar_pieces + 1)
-        a = np.linspace(-math.pi, math.pi, azimuth_pieces + 1)
-        dirs = [(p[i], p[i + 1], a[j], a[j + 1]) for i in range(polar_pieces) for j in range(azimuth_pieces)]
-        lo, hi = [], []
-        # at r = 0 the direction of Omega is irrelevant
-        w_dirs = dirs if self.omega_hi > 0 else [(0.0, math.pi, -math.pi, math.pi)]
-        for d1 in dirs:
-            for d2 in w_dirs:
-                lo.append([self.theta_lo, d1[0], d1[2], self.omega_lo, d2[0], d2[2]])
-                hi.append([self.theta_hi, d1[1], d1[3], self.omega_hi, d2[1], d2[3]])
-        return np.array(lo), np.array(hi)
+    def as_dict(self) -> dict:
+        return {"theta": [self.theta_lo, self.theta_hi], "omega": [self.omega_lo, self.omega_hi]}
 
 
-def state_from_coordinates(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(theta, xi, Omega) as floats from prover coordinates (..., 6)."""
-    x = np.asarray(x, dtype=float)
-    xi = np.stack([np.sin(x[..., 1]) * np.cos(x[..., 2]), np.sin(x[..., 1]) * np.sin(x[..., 2]), np.cos(x[..., 1])], -1)
-    w = np.stack([np.sin(x[..., 4]) * np.cos(x[..., 5]), np.sin(x[..., 4]) * np.sin(x[..., 5]), np.cos(x[..., 4])], -1)
-    return x[..., 0], xi, x[..., 3, None] * w
+def unit_vector(polar, azimuth, sin, cos) -> list:
+    """``(sin p cos a, sin p sin a, cos p)`` with any ``sin``/``cos`` (SymPy, numpy or intervals)."""
+    return [sin(polar) * cos(azimuth), sin(polar) * sin(azimuth), cos(polar)]
+
+
+def _direction_pieces(polar_pieces: int = 4, azimuth_pieces: int = 8) -> list[tuple[float, float, float, float]]:
+    p = np.linspace(0.0, math.pi, polar_pieces + 1)
+    a = np.linspace(-math.pi, math.pi, azimuth_pieces + 1)
+    return [(p[i], p[i + 1], a[j], a[j + 1]) for i in range(polar_pieces) for j in range(azimuth_pieces)]
 
 
 @dataclass
 class BoxBounds:
     """What one batch evaluation tells about each box.
 
-    ``lower``: rigorous lower bound of the condition over the box; ``smear``: (m, 6) estimate of
-    each coordinate's contribution to the enclosure width (split the largest); ``probe``: a point
-    of each box worth testing as a counterexample and ``probe_value`` its rigorous enclosure.
+    ``lower``: rigorous lower bound of the condition over the box (and the shell);
+    ``smear``: (m, dim) contribution of each coordinate to the enclosure width (split the largest);
+    ``probe``: a state per box worth testing as a counterexample (evaluation coordinates),
+    ``probe_value`` its rigorous enclosure; ``mu``: the dual multiplier used (quadratic mode).
     """
 
     lower: np.ndarray
     smear: np.ndarray
     probe: np.ndarray
     probe_value: Interval
-
-
-class RegionCondition:
-    """One condition compiled over prover coordinates: float, interval and gradient evaluators.
-
-    When the condition is a polynomial of degree <= 2 in r = |Omega| (every PD-type law), it also
-    compiles the coefficients ``y = A r^2 + Bc r + C`` (functions of the other five coordinates):
-    boxes then never split in r, and the first violating radius of a box is bounded directly.
-    """
-
-    def __init__(self, conditions: Conditions, name: str = "y2"):
-        if name not in CONDITION_NAMES:
-            raise InputError("condition", f"unknown condition {name!r}", f"choose one of {CONDITION_NAMES}")
-        self.conditions, self.name = conditions, name
-        theta, p1, a1, r, p2, a2 = _X
-        xi = sp.Matrix([sp.sin(p1) * sp.cos(a1), sp.sin(p1) * sp.sin(a1), sp.cos(p1)])
-        w = sp.Matrix([sp.sin(p2) * sp.cos(a2), sp.sin(p2) * sp.sin(a2), sp.cos(p2)])
-        self.expression = conditions.expressions(theta, xi, r * w, r**2)[name]
-        self.program = Program([self.expression], _X)
-        self.coefficients: Program | None = None
-        if sp.diff(self.expression, r, 3) == 0:
-            C = self.expression.subs(r, 0)
-            Bc = sp.diff(self.expression, r).subs(r, 0)
-            A = sp.diff(self.expression, r, 2).subs(r, 0) / 2
-            self.coefficients = Program([A, Bc, C], _X)
-
-    @property
-    def quadratic(self) -> bool:
-        return self.coefficients is not None
-
-    def values(self, x: np.ndarray) -> np.ndarray:
-        """Float values at points (m, 6) (not rigorous: for search and sampling)."""
-        with np.errstate(all="ignore"):
-            return np.asarray(self.program.run(FLOATS, [x[:, i] for i in range(6)])[0], dtype=float) * np.ones(len(x))
-
-    def enclose_points(self, x: np.ndarray) -> Interval:
-        """Rigorous enclosure of the condition at points (m, 6)."""
-        with np.errstate(all="ignore"):
-            return self.program.run(intervals, [Interval(x[:, i]) for i in range(6)])[0]
-
-    def _enclose(self, program: Program, lo: np.ndarray, hi: np.ndarray) -> tuple[list["Enclosure"], Interval]:
-        """Each output of ``program`` over boxes: natural extension, interval gradient, centre value,
-        and the lower/upper bounds of the tighter of the natural and mean-value forms."""
-        m = len(lo)
-        mid = np.minimum(np.maximum(0.5 * (lo + hi), lo), hi)
-        outs = program.run(gradients, gradients.Gradient.variables(lo, hi))
-        centres = program.run(intervals, [Interval(mid[:, i]) for i in range(6)])
-        offsets = Interval(np.nextafter(lo - mid, -np.inf), np.nextafter(hi - mid, np.inf))
-        result = []
-        for g, c in zip(outs, centres):
-            grad = Interval(np.broadcast_to(g.grad.lo, (m, 6)), np.broadcast_to(g.grad.hi, (m, 6)))
-            centre = Interval(np.broadcast_to(c.lo, (m,)), np.broadcast_to(c.hi, (m,)))
-            total = centre
-            for i in range(6):
-                total = total + grad[:, i] * offsets[:, i]
-            natural = Interval(np.broadcast_to(g.value.lo, (m,)), np.broadcast_to(g.value.hi, (m,)))
-            lower = np.fmax(natural.lo, total.lo)  # fmax ignores a NaN side
-            upper = np.fmin(natural.hi, total.hi)
-            result.append(Enclosure(np.where(np.isnan(lower), -np.inf, lower), np.where(np.isnan(upper), np.inf, upper), grad, centre))
-        return result, offsets
-
-    def bound_boxes(self, lo: np.ndarray, hi: np.ndarray) -> BoxBounds:
-        """Rigorous lower bound of the condition over each box (m, 6) and a probe point per box.
-
-        Quadratic conditions: the centre's quadratic is minimized exactly over the box's r range,
-        and the mean-value remainder uses the r-dependent interval gradient.
-        """
-        width = hi - lo
-        with np.errstate(all="ignore"):
-            probe = np.minimum(np.maximum(0.5 * (lo + hi), lo), hi)
-            if self.coefficients is None:
-                (f,), _ = self._enclose(self.program, lo, hi)
-                lower, smear = f.lower, _magnitude(f.grad) * width
-            else:
-                (A, Bc, C), offsets = self._enclose(self.coefficients, lo, hi)
-                ra, rb = lo[:, 3], hi[:, 3]
-                R = Interval(ra, rb)[:, None]
-                slope = A.grad * R ** 2 + Bc.grad * R + C.grad  # d y / d x_i over the box, (m, 6)
-                remainder = Interval(np.zeros(len(lo)))
-                for i in (0, 1, 2, 4, 5):
-                    remainder = remainder + slope[:, i] * offsets[:, i]
-                centre_min = quadratic_minimum(A.centre.lo, Bc.centre.lo, C.centre.lo, ra, rb)
-                mean_value = (Interval(centre_min) + remainder).lo
-                separate = quadratic_minimum(A.lower, Bc.lower, C.lower, ra, rb)
-                lower = np.fmax(np.where(np.isnan(mean_value), -np.inf, mean_value), separate)
-                smear = _magnitude(slope) * width
-                dslope = Interval(2.0) * A.grad * R + Bc.grad
-                smear[:, 3] = sum(_magnitude(dslope[:, i]) * width[:, i] for i in (0, 1, 2, 4, 5)) * width[:, 3] / 2
-                probe[:, 3] = _float_argmin(_mid(A.centre), _mid(Bc.centre), _mid(C.centre), ra, rb)
-            return BoxBounds(lower, smear, probe, self.enclose_points(probe))
-
-    def bound_first_violation(self, lo: np.ndarray, hi: np.ndarray, r_top: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, Interval]:
-        """For boxes over r in [0, r_top]: a rigorous lower bound of the smallest radius where the
-        condition can fail (inf: nowhere below r_top), smear, a probe point just past the centre's
-        first root, and the probe's enclosure.
-
-        Quadratic conditions: the first root rho(x) of A r^2 + Bc r + C is bounded by the
-        mean-value form of rho itself, with the gradient from the implicit function theorem,
-        grad rho = -(grad A rho^2 + grad Bc rho + grad C) / (2 A rho + Bc), valid where that
-        denominator is negative over the box (a simple, downward crossing).
-        """
-        with np.errstate(all="ignore"):
-            if self.coefficients is None:
-                bounds = self.bound_boxes(lo, hi)
-                radius = np.where(bounds.lower >= 0, np.inf, lo[:, 3])
-                return radius, bounds.smear, bounds.probe, bounds.probe_value
-            (A, Bc, C), offsets = self._enclose(self.coefficients, lo, hi)
-            crude_lo = first_positive_root_lower(A.lower, Bc.lower, C.lower)
-            crude_hi = first_positive_root_upper(A.upper, Bc.upper, C.upper)
-            P = Interval(crude_lo, np.maximum(crude_lo, crude_hi))[:, None]
-            A_x, B_x = Interval(A.lower, A.upper)[:, None], Interval(Bc.lower, Bc.upper)[:, None]
-            denominator = Interval(2.0) * A_x * P + B_x
-            valid = np.isfinite(crude_hi) & (denominator.hi[:, 0] < 0)
-            grad_rho = -(A.grad * P ** 2 + Bc.grad * P + C.grad) / denominator  # (m, 6)
-            rho_c = root_enclosure(A.centre, Bc.centre, C.centre)
-            mv = rho_c
-            for i in (0, 1, 2, 4, 5):
-                mv = mv + grad_rho[:, i] * offsets[:, i]
-            mv_lo = np.where(valid & np.isfinite(mv.lo), mv.lo, -np.inf)
-            radius = np.fmax(crude_lo, mv_lo)
-            radius = np.where(crude_lo >= r_top, np.inf, radius)
-            width = hi - lo
-            smear = np.where(valid[:, None], _magnitude(grad_rho), 1e300) * width
-            smear[:, 3] = 0.0
-            probe = np.minimum(np.maximum(0.5 * (lo + hi), lo), hi)
-            root = np.where(np.isfinite(rho_c.hi), rho_c.hi, r_top)
-            probe[:, 3] = np.minimum(np.nextafter(root * (1 + 1e-9), np.inf), r_top)
-            return radius, smear, probe, self.enclose_points(probe)
+    mu: np.ndarray | None = None
 
 
 @dataclass
 class Enclosure:
-    """Rigorous bounds of one expression over a batch of boxes."""
+    """Rigorous bounds of one expression over a batch of boxes (tighter of natural and mean-value)."""
 
     lower: np.ndarray
     upper: np.ndarray
-    grad: Interval  # (m, 6)
-    centre: Interval  # at the box centres
+    grad: Interval  # (m, dim)
+
+
+def mean_value(g: gradients.Gradient, centre: Interval, offsets: Interval) -> Enclosure:
+    """Intersect the natural extension ``g.value`` with ``centre + grad . offsets``."""
+    m, dim = offsets.shape
+    grad = Interval(np.broadcast_to(g.grad.lo, (m, dim)), np.broadcast_to(g.grad.hi, (m, dim)))
+    total = Interval(np.broadcast_to(centre.lo, (m,)), np.broadcast_to(centre.hi, (m,)))
+    for i in range(dim):
+        total = total + grad[:, i] * offsets[:, i]
+    lo = np.fmax(np.broadcast_to(g.value.lo, (m,)), total.lo)  # fmax ignores a NaN side
+    hi = np.fmin(np.broadcast_to(g.value.hi, (m,)), total.hi)
+    return Enclosure(np.where(np.isnan(lo), -np.inf, lo), np.where(np.isnan(hi), np.inf, hi), grad)
 
 
 def _magnitude(x: Interval) -> np.ndarray:
@@ -249,70 +135,252 @@ def _magnitude(x: Interval) -> np.ndarray:
     return np.where(np.isfinite(mag), mag, 1e300)
 
 
-def _mid(x: Interval) -> np.ndarray:
-    return 0.5 * (x.lo + x.hi)
+def _centres(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, Interval]:
+    mid = np.minimum(np.maximum(0.5 * (lo + hi), lo), hi)
+    offsets = Interval(np.nextafter(lo - mid, -np.inf), np.nextafter(hi - mid, np.inf))
+    return mid, offsets
 
 
-def root_enclosure(A: Interval, B: Interval, C: Interval) -> Interval:
-    """Enclosure of the first positive root 2C / (-B + sqrt(B^2 - 4AC)) for interval coefficients
-    (NaN where the formula does not apply)."""
-    disc = B ** 2 - Interval(4.0) * A * C
-    return (Interval(2.0) * C) / (intervals.sqrt(disc) - B)
+class CompiledCondition:
+    """Common interface of the two box coverings; see :func:`compile_condition`."""
+
+    name: str
+    dim: int
+    point_program: Program  # the condition over evaluation coordinates (6 per state)
+
+    def values(self, points: np.ndarray) -> np.ndarray:
+        """Float values at states (m, 6) in evaluation coordinates (not rigorous)."""
+        with np.errstate(all="ignore"):
+            return np.asarray(self.point_program.run(FLOATS, [points[:, i] for i in range(6)])[0], dtype=float) * np.ones(len(points))
+
+    def enclose_points(self, points: np.ndarray) -> Interval:
+        """Rigorous enclosure of the condition at states (m, 6) in evaluation coordinates."""
+        with np.errstate(all="ignore"):
+            out = self.point_program.run(intervals, [Interval(points[:, i]) for i in range(6)])[0]
+        return Interval(np.broadcast_to(out.lo, (len(points),)), np.broadcast_to(out.hi, (len(points),)))
 
 
-def first_positive_root_upper(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
-    """Rigorous upper bound of the first r >= 0 where A r^2 + B r + C <= 0 (inf if none)."""
-    A_, B_, C_ = Interval(A), Interval(B), Interval(C)
-    disc = B_ ** 2 - Interval(4.0) * A_ * C_
-    root = root_enclosure(A_, B_, C_)
-    with np.errstate(all="ignore"):
-        none = ((A >= 0) & (B >= 0)) | ((A > 0) & (disc.lo <= 0)) | ~np.isfinite(root.hi) | (root.hi < 0)
-        r = np.where(none, np.inf, root.hi)
-    return np.where(C <= 0, 0.0, r)
+class GenericCondition(CompiledCondition):
+    """Any condition, over 6-D boxes (theta, polar, azimuth, r, polar_w, azimuth_w)."""
+
+    dim = 6
+    coordinates = ("theta", "polar", "azimuth", "r", "polar_w", "azimuth_w")
+
+    def __init__(self, conditions: Conditions, name: str):
+        self.conditions, self.name = conditions, name
+        xi = sp.Matrix(unit_vector(_P, _A, sp.sin, sp.cos))
+        w = sp.Matrix(unit_vector(_PW, _AW, sp.sin, sp.cos))
+        self.expression = conditions.expressions(_T, xi, _R * w, _R**2)[name]
+        self.variables = (_T, _P, _A, _R, _PW, _AW)
+        self.point_program = Program([self.expression], self.variables)
+
+    @staticmethod
+    def state(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        x = np.asarray(points, dtype=float)
+        xi = np.stack(unit_vector(x[..., 1], x[..., 2], np.sin, np.cos), -1)
+        w = np.stack(unit_vector(x[..., 4], x[..., 5], np.sin, np.cos), -1)
+        return x[..., 0], xi, x[..., 3, None] * w
+
+    def initial_boxes(self, region: Region) -> tuple[np.ndarray, np.ndarray]:
+        dirs = _direction_pieces()
+        w_dirs = dirs if region.omega_hi > 0 else [(0.0, math.pi, -math.pi, math.pi)]
+        lo = [[region.theta_lo, d[0], d[2], region.omega_lo, e[0], e[2]] for d in dirs for e in w_dirs]
+        hi = [[region.theta_hi, d[1], d[3], region.omega_hi, e[1], e[3]] for d in dirs for e in w_dirs]
+        return np.array(lo), np.array(hi)
+
+    def bound(self, lo: np.ndarray, hi: np.ndarray, region: Region) -> BoxBounds:
+        mid, offsets = _centres(lo, hi)
+        with np.errstate(all="ignore"):
+            (g,) = self.point_program.run(gradients, gradients.Gradient.variables(lo, hi))
+            centre = self.enclose_points(mid)
+            enc = mean_value(g, centre, offsets)
+        return BoxBounds(enc.lower, _magnitude(enc.grad) * (hi - lo), mid, centre)
+
+    def first_violation(self, lo: np.ndarray, hi: np.ndarray, v_top: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, Interval]:
+        """Lower bound of the smallest failing |Omega| per box (inf: none in the box), smear, probe."""
+        b = self.bound(lo, hi, None)  # type: ignore[arg-type]
+        radius = np.where(b.lower >= 0, np.inf, lo[:, 3])
+        return radius, b.smear, b.probe, b.probe_value
+
+    @staticmethod
+    def probe_radius(probe: np.ndarray) -> np.ndarray:
+        return probe[:, 3]
 
 
-def _float_argmin(a: np.ndarray, b: np.ndarray, c: np.ndarray, ra: np.ndarray, rb: np.ndarray) -> np.ndarray:
-    """Where the float quadratic a r^2 + b r + c is smallest on [ra, rb]."""
-    with np.errstate(all="ignore"):
-        vertex = np.where(a > 0, -b / (2 * a), np.nan)
-    fa, fb = (a * ra + b) * ra + c, (a * rb + b) * rb + c
-    best = np.where(fa <= fb, ra, rb)
-    inside = np.isfinite(vertex) & (vertex > ra) & (vertex < rb)
-    return np.where(inside, vertex, best)
+class QuadraticCondition(CompiledCondition):
+    """A condition quadratic in Omega, over 3-D boxes (theta, polar, azimuth) with a dual multiplier.
 
-
-def quadratic_minimum(A: np.ndarray, B: np.ndarray, C: np.ndarray, ra: np.ndarray, rb: np.ndarray) -> np.ndarray:
-    """Rigorous lower bound of min over r in [ra, rb] (ra >= 0) of A r^2 + B r + C for float A, B, C."""
-    A_, B_, C_ = Interval(A), Interval(B), Interval(C)
-    at = lambda r: (A_ * Interval(r) + B_) * Interval(r) + C_
-    out = np.minimum(at(ra).lo, at(rb).lo)
-    with np.errstate(all="ignore"):
-        vertex = np.where(A > 0, -B / (2 * A), np.nan)
-        near = np.isfinite(vertex) & (vertex >= ra * (1 - 1e-9) - 1e-300) & (vertex <= rb * (1 + 1e-9) + 1e-300)
-        vertex_value = (C_ - B_ ** 2 / (Interval(4.0) * A_)).lo
-    out = np.where(near, np.minimum(out, vertex_value), out)
-    return np.where(np.isnan(out), -np.inf, out)
-
-
-def first_positive_root_lower(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
-    """Rigorous lower bound of the first r >= 0 with A r^2 + B r + C < 0 (float A, B, C).
-
-    0 when C <= 0; inf when the quadratic stays positive on [0, inf). Uses the cancellation-free
-    form r = 2C / (-B + sqrt(B^2 - 4AC)).
+    Evaluation coordinates of a state are (theta, polar, azimuth, Omega_1, Omega_2, Omega_3).
     """
-    A_, B_, C_ = Interval(A), Interval(B), Interval(C)
-    disc = B_ ** 2 - Interval(4.0) * A_ * C_
-    root = root_enclosure(A_, B_, C_)
-    with np.errstate(all="ignore"):
-        never = ((A > 0) & ((B >= 0) | (disc.hi < 0))) | ((A == 0) & (B >= 0))
-        r = np.where(never, np.inf, root.lo)
-        r = np.where(np.isnan(r), 0.0, r)
-    return np.where(C > 0, np.maximum(r, 0.0), 0.0)
+
+    dim = 3
+    coordinates = ("theta", "polar", "azimuth")
+
+    def __init__(self, conditions: Conditions, name: str, expression: sp.Expr, parts: tuple[list, list, sp.Expr]):
+        self.conditions, self.name, self.expression = conditions, name, expression
+        M, g, c0 = parts
+        self.variables = (_T, _P, _A)
+        self.coefficient_program = Program([*M, *g, c0], self.variables)
+        self.point_program = Program([expression], (_T, _P, _A, *_W))
+
+    @classmethod
+    def try_compile(cls, conditions: Conditions, name: str) -> "QuadraticCondition | None":
+        """The quadratic form in Omega, or None when the condition is not quadratic in Omega."""
+        xi = sp.Matrix(unit_vector(_P, _A, sp.sin, sp.cos))
+        W = sp.Matrix(_W)
+        expr = conditions.expressions(_T, xi, W, sum(w**2 for w in _W))[name]
+        t = sp.Symbol("t")
+        if sp.diff(expr.subs({w: t * w for w in _W}, simultaneous=True), t, 3) != 0:
+            return None
+        zero = {w: 0 for w in _W}
+        grad = [sp.diff(expr, w) for w in _W]
+        M = [sp.diff(grad[i], _W[j]).subs(zero) / 2 for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))]
+        g = [gi.subs(zero) for gi in grad]
+        return cls(conditions, name, expr, (M, g, expr.subs(zero)))
+
+    @staticmethod
+    def state(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        x = np.asarray(points, dtype=float)
+        return x[..., 0], np.stack(unit_vector(x[..., 1], x[..., 2], np.sin, np.cos), -1), x[..., 3:6]
+
+    def initial_boxes(self, region: Region) -> tuple[np.ndarray, np.ndarray]:
+        dirs = _direction_pieces()
+        lo = [[region.theta_lo, d[0], d[2]] for d in dirs]
+        hi = [[region.theta_hi, d[1], d[3]] for d in dirs]
+        return np.array(lo), np.array(hi)
+
+    # float side: the best multiplier at the box centres -------------------------------------
+    def float_form(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """M (m, 3, 3), g (m, 3), c0 (m,) at points (m, 3)."""
+        with np.errstate(all="ignore"):
+            out = [np.asarray(v, dtype=float) * np.ones(len(x)) for v in self.coefficient_program.run(FLOATS, [x[:, i] for i in range(3)])]
+        m11, m12, m13, m22, m23, m33, g1, g2, g3, c0 = out
+        M = np.stack([np.stack([m11, m12, m13], -1), np.stack([m12, m22, m23], -1), np.stack([m13, m23, m33], -1)], -2)
+        return M, np.stack([g1, g2, g3], -1), c0
+
+    @staticmethod
+    def best_multiplier(M: np.ndarray, g: np.ndarray, c0: np.ndarray, shell: float | None) -> tuple[np.ndarray, np.ndarray]:
+        """Numerically best mu < min(lambda_min(M), 0) and the primal minimizer Omega(mu).
+
+        ``shell=None``: maximize the certified radius sqrt(F(mu) / -mu) (envelopes);
+        ``shell=V``: maximize the bound mu V^2 + F(mu) on the sphere |Omega| = V (proofs).
+        """
+        lam, vec = np.linalg.eigh(np.where(np.isfinite(M), M, 0.0))
+        beta = np.einsum("mij,mi->mj", vec, np.where(np.isfinite(g), g, 0.0))  # components of g in the eigenbasis
+        top = np.minimum(lam[:, 0], 0.0)
+        scale = 1.0 + np.abs(lam).max(axis=1) + np.linalg.norm(g, axis=1)
+
+        def objective(mu: np.ndarray) -> np.ndarray:
+            F = c0 - 0.25 * np.sum(beta**2 / (lam - mu[:, None]), axis=1)
+            return F / -mu if shell is None else mu * shell**2 + F
+
+        # golden-section search over mu = top - exp(t)
+        a = np.full(len(c0), math.log(1e-10)) + np.log(scale)
+        b = np.full(len(c0), math.log(1e8)) + np.log(scale)
+        ratio = (math.sqrt(5) - 1) / 2
+        with np.errstate(all="ignore"):
+            for _ in range(90):
+                t1, t2 = b - ratio * (b - a), a + ratio * (b - a)
+                f1, f2 = objective(top - np.exp(t1)), objective(top - np.exp(t2))
+                better = np.nan_to_num(f1, nan=-np.inf) >= np.nan_to_num(f2, nan=-np.inf)
+                b = np.where(better, t2, b)
+                a = np.where(better, a, t1)
+            mu = top - np.exp(0.5 * (a + b))
+            omega = -0.5 * np.einsum("mij,mj->mi", vec, beta / (lam - mu[:, None]))
+        return mu, omega
+
+    # rigorous side ----------------------------------------------------------------------------
+    def _dual(self, ns_values: list, mu: Interval) -> tuple:
+        """Leading minors of N = M - mu I and F = c0 - g^T adj(N) g / (4 det N), in any arithmetic."""
+        m11, m12, m13, m22, m23, m33, g1, g2, g3, c0 = ns_values
+        n11, n22, n33 = m11 - mu, m22 - mu, m33 - mu
+        a11 = n22 * n33 - m23 ** 2
+        a22 = n11 * n33 - m13 ** 2
+        a33 = n11 * n22 - m12 ** 2
+        a12 = m13 * m23 - m12 * n33
+        a13 = m12 * m23 - m13 * n22
+        a23 = m12 * m13 - n11 * m23
+        det = n11 * a11 + m12 * a12 + m13 * a13
+        q = g1 ** 2 * a11 + g2 ** 2 * a22 + g3 ** 2 * a33 + 2.0 * (g1 * g2 * a12 + g1 * g3 * a13 + g2 * g3 * a23)
+        F = c0 - q / (4.0 * det)
+        return n11, a33, det, F
+
+    def _enclose_dual(self, lo: np.ndarray, hi: np.ndarray, mu: np.ndarray) -> tuple[np.ndarray, Enclosure]:
+        """(positive definiteness of M - mu I over each box, enclosure of F over each box)."""
+        mid, offsets = _centres(lo, hi)
+        mu_iv = Interval(mu)
+        with np.errstate(all="ignore"):
+            box = self.coefficient_program.run(gradients, gradients.Gradient.variables(lo, hi))
+            box = [v if isinstance(v, gradients.Gradient) else gradients.Gradient(v, Interval(np.zeros((len(lo), 3)))) for v in box]
+            at_centre = self.coefficient_program.run(intervals, [Interval(mid[:, i]) for i in range(3)])
+            outs_box = self._dual(box, mu_iv)
+            outs_centre = self._dual(at_centre, mu_iv)
+            encs = [mean_value(b, c, offsets) for b, c in zip(outs_box, outs_centre)]
+        pd = (encs[0].lower > 0) & (encs[1].lower > 0) & (encs[2].lower > 0)
+        return pd, encs[3]
+
+    def _probe(self, mid: np.ndarray, omega: np.ndarray) -> np.ndarray:
+        return np.column_stack([mid, omega])
+
+    def bound(self, lo: np.ndarray, hi: np.ndarray, region: Region) -> BoxBounds:
+        """Lower bound of the condition over box x shell: mu Vb^2 + F (mu < 0), rigorous."""
+        mid = np.minimum(np.maximum(0.5 * (lo + hi), lo), hi)
+        vb = region.omega_hi
+        M, g, c0 = self.float_form(mid)
+        mu, omega = self.best_multiplier(M, g, c0, shell=max(vb, 1e-300))
+        mu = np.where(np.isfinite(mu) & (mu < 0), mu, -1.0)
+        pd, F = self._enclose_dual(lo, hi, mu)
+        with np.errstate(all="ignore"):
+            lower = (Interval(mu) * Interval(vb) ** 2 + Interval(F.lower)).lo
+        lower = np.where(pd & np.isfinite(lower), lower, -np.inf)
+        norm = np.linalg.norm(omega, axis=1)
+        scale = np.where(norm > 0, np.clip(norm, region.omega_lo, vb) / np.where(norm > 0, norm, 1.0), 0.0)
+        omega = omega * scale[:, None] * (1 - 1e-13)
+        if region.omega_lo > 0:  # keep the probe inside the shell
+            n2 = np.linalg.norm(omega, axis=1)
+            omega = np.where((n2 < region.omega_lo)[:, None], omega * (region.omega_lo / np.maximum(n2, 1e-300) * (1 + 1e-13))[:, None], omega)
+        probe = self._probe(mid, np.where(np.isfinite(omega), omega, 0.0))
+        return BoxBounds(lower, _magnitude(F.grad) * (hi - lo), probe, self.enclose_points(probe), mu)
+
+    def first_violation(self, lo: np.ndarray, hi: np.ndarray, v_top: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, Interval]:
+        """Rigorous lower bound sqrt(F / -mu) of the smallest failing |Omega| over each box, smear,
+        and a probe just beyond the centre's first violation (the exact TRS minimizer)."""
+        mid = np.minimum(np.maximum(0.5 * (lo + hi), lo), hi)
+        M, g, c0 = self.float_form(mid)
+        mu, omega = self.best_multiplier(M, g, c0, shell=None)
+        mu = np.where(np.isfinite(mu) & (mu < 0), mu, -1.0)
+        pd, F = self._enclose_dual(lo, hi, mu)
+        with np.errstate(all="ignore"):
+            radius = intervals.sqrt(Interval(np.maximum(F.lower, 0.0)) / Interval(-mu)).lo
+        radius = np.where(pd & (F.lower > 0) & np.isfinite(radius), radius, 0.0)
+        radius = np.where(radius >= v_top, np.inf, radius)
+        omega = np.where(np.isfinite(omega), omega, 0.0)
+        omega = np.where((c0 <= 0)[:, None], 0.0, omega * (1 + 1e-9))
+        norm = np.linalg.norm(omega, axis=1)
+        omega = np.where((norm > v_top)[:, None], omega * (v_top / np.maximum(norm, 1e-300))[:, None], omega)
+        probe = self._probe(mid, omega)
+        return radius, _magnitude(F.grad) * (hi - lo), probe, self.enclose_points(probe)
+
+    @staticmethod
+    def probe_radius(probe: np.ndarray) -> np.ndarray:
+        return np.linalg.norm(probe[:, 3:6], axis=1)
+
+
+def compile_condition(conditions: Conditions, name: str = "y2") -> CompiledCondition:
+    """Compile ``conditions[name]`` for the prover: quadratic in Omega if possible, else generic."""
+    if name not in CONDITION_NAMES:
+        raise InputError("condition", f"unknown condition {name!r}", f"choose one of {CONDITION_NAMES}")
+    quadratic = QuadraticCondition.try_compile(conditions, name)
+    return quadratic if quadratic is not None else GenericCondition(conditions, name)
 
 
 @dataclass
 class Witness:
-    """A state where the condition is provably negative: ``value`` encloses its exact value."""
+    """A state where the condition is provably negative: ``value`` encloses its exact value.
+
+    ``coordinates`` are the evaluation coordinates the enclosure was computed at (the state is
+    exactly the one they define; ``xi`` and ``omega`` are its float rendering).
+    """
 
     theta: float
     xi: tuple[float, float, float]
@@ -322,22 +390,16 @@ class Witness:
 
     @property
     def omega_norm(self) -> float:
-        return float(self.coordinates[3])
+        return float(np.linalg.norm(self.omega))
 
     def as_dict(self) -> dict:
-        return {
-            "theta": self.theta,
-            "xi": list(self.xi),
-            "omega": list(self.omega),
-            "omega_norm": self.omega_norm,
-            "coordinates": list(self.coordinates),
-            "value_enclosure": list(self.value),
-        }
+        return {"theta": self.theta, "xi": list(self.xi), "omega": list(self.omega), "omega_norm": self.omega_norm,
+                "coordinates": list(self.coordinates), "value_enclosure": list(self.value)}
 
     @classmethod
-    def from_point(cls, x: np.ndarray, enclosure: tuple[float, float]) -> "Witness":
-        theta, xi, w = state_from_coordinates(np.asarray(x, dtype=float))
-        return cls(float(theta), tuple(map(float, xi)), tuple(map(float, w)), tuple(map(float, x)), (float(enclosure[0]), float(enclosure[1])))
+    def from_probe(cls, compiled: CompiledCondition, point: np.ndarray, enclosure: tuple[float, float]) -> "Witness":
+        theta, xi, w = compiled.state(np.asarray(point, dtype=float)[None, :])
+        return cls(float(theta[0]), tuple(map(float, xi[0])), tuple(map(float, w[0])), tuple(map(float, point)), (float(enclosure[0]), float(enclosure[1])))
 
 
 @dataclass
@@ -353,17 +415,24 @@ class Statistics:
 
 @dataclass
 class Proof:
-    """Outcome of :func:`prove`: status, witness (if Refuted), leaf boxes (certificate), statistics."""
+    """Outcome of :func:`prove`: status, witness (if Refuted), leaf boxes (certificate), statistics.
+
+    The certificate of a Verified result is ``leaves_lo/leaves_hi`` (boxes in the coordinates of
+    ``coordinates``) and, in quadratic mode, ``leaves_mu``: for every leaf, ``M - mu I`` is
+    positive definite and ``mu Vb^2 + c0 - g^T (M - mu I)^-1 g / 4 >= 0`` over the leaf.
+    """
 
     status: Status
     condition: str
     region: Region
     message: str
+    mode: str
+    coordinates: tuple[str, ...]
     witness: Witness | None = None
-    leaves_lo: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)), repr=False)
-    leaves_hi: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)), repr=False)
-    undecided_lo: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)), repr=False)
-    undecided_hi: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)), repr=False)
+    leaves_lo: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)), repr=False)
+    leaves_hi: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)), repr=False)
+    leaves_mu: np.ndarray | None = field(default=None, repr=False)
+    undecided: int = 0
     statistics: Statistics = field(default_factory=Statistics)
 
     @property
@@ -376,149 +445,38 @@ class Proof:
 
     def __str__(self) -> str:
         s = self.statistics
-        text = f"{self.status}: {self.condition} >= 0 on theta in [{self.region.theta_lo}, {self.region.theta_hi}], |Omega| in [{self.region.omega_lo}, {self.region.omega_hi}] ({s.boxes} boxes, depth {s.max_depth}, {s.seconds:.3f} s)"
+        r = self.region
+        text = f"{self.status}: {self.condition} >= 0 on theta in [{r.theta_lo:.6g}, {r.theta_hi:.6g}], |Omega| in [{r.omega_lo:.6g}, {r.omega_hi:.6g}] ({s.boxes} boxes, depth {s.max_depth}, {s.seconds:.3f} s)"
         if self.witness is not None:
             w = self.witness
-            text += f"\n  witness: theta={w.theta:.9g}, xi={[round(v, 9) for v in w.xi]}, Omega={[round(v, 9) for v in w.omega]} (|Omega|={w.omega_norm:.9g}); {self.condition} in [{w.value[0]:.6g}, {w.value[1]:.6g}] < 0"
+            text += (f"\n  witness: theta = {w.theta:.12g}, xi = [{', '.join(f'{v:.12g}' for v in w.xi)}], "
+                     f"Omega = [{', '.join(f'{v:.12g}' for v in w.omega)}] (|Omega| = {w.omega_norm:.9g}); "
+                     f"{self.condition} in [{w.value[0]:.6g}, {w.value[1]:.6g}] < 0")
         if self.status is Status.INCONCLUSIVE:
             text += f"\n  {self.message}"
         return text
 
 
-def search_counterexample(cond: RegionCondition, starts: np.ndarray, lo: np.ndarray, hi: np.ndarray, iterations: int = 40) -> tuple[np.ndarray, Interval] | None:
-    """Local descent (bounded L-BFGS on the float evaluator) from ``starts``; verify rigorously.
-
-    Returns the best point and its enclosure when the enclosure is provably negative.
-    """
+def _local_search(cond: CompiledCondition, starts: np.ndarray, region: Region, tries: int = 8) -> Witness | None:
+    """Bounded L-BFGS descent of the float condition from the most suspicious probes (generic mode);
+    a point counts only when its rigorous enclosure is negative."""
     from scipy.optimize import minimize
 
+    bounds = [(region.theta_lo, region.theta_hi), (0.0, math.pi), (-math.pi, math.pi), (region.omega_lo, region.omega_hi), (0.0, math.pi), (-math.pi, math.pi)]
     best = None
-    for x0, l, h in zip(starts, lo, hi):
-        def f(x: np.ndarray) -> float:
-            v = float(cond.values(x[None, :])[0])
-            return v if np.isfinite(v) else 1e300
-
-        res = minimize(f, x0, method="L-BFGS-B", bounds=list(zip(l, h)), options={"maxiter": iterations})
-        x = np.minimum(np.maximum(res.x, l), h)
+    for x0 in starts[:tries]:
+        res = minimize(lambda x: float(np.nan_to_num(cond.values(x[None, :])[0], nan=1e300)), x0, method="L-BFGS-B", bounds=bounds, options={"maxiter": 40})
+        x = np.array([min(max(v, b[0]), b[1]) for v, b in zip(res.x, bounds)])
         enc = cond.enclose_points(x[None, :])
-        if enc.hi[0] < 0 and (best is None or enc.hi[0] < best[1].hi[0]):
-            best = (x, enc)
+        if enc.hi[0] < 0 and (best is None or enc.hi[0] < best.value[1]):
+            best = Witness.from_probe(cond, x, (enc.lo[0], enc.hi[0]))
     return best
 
 
-def prove(
-    conditions: Conditions,
-    region: Region,
-    delta: float = 1e-4,
-    *,
-    condition: str = "y2",
-    max_boxes: int = 3_000_000,
-    batch_size: int = 8192,
-    time_limit: float | None = None,
-    keep_leaves: bool = True,
-    compiled: RegionCondition | None = None,
-) -> Proof:
-    """Decide ``condition >= 0`` for every state of ``region``.
-
-    ``delta``: boxes narrower than this in every coordinate are not split further (they are
-    reported as undecided and the result is Inconclusive unless a witness is found).
-    """
-    delta = finite_number(delta, "delta", positive=True)
-    cond = compiled if compiled is not None else RegionCondition(conditions, condition)
-    start = time.perf_counter()
-    stats = Statistics()
-    splittable = np.ones(6, bool)
-    lo, hi = region.initial_boxes()
-    depth = np.zeros(len(lo), dtype=np.int64)
-    stack_lo, stack_hi, stack_depth = [lo], [hi], [depth]
-    leaves_lo: list[np.ndarray] = []
-    leaves_hi: list[np.ndarray] = []
-    undecided_lo: list[np.ndarray] = []
-    undecided_hi: list[np.ndarray] = []
-    suspects: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []  # (centre, value, lo, hi)
-
-    def finish(status: Status, message: str, witness: Witness | None = None) -> Proof:
-        stats.seconds = time.perf_counter() - start
-        cat = lambda parts: np.concatenate(parts) if parts else np.zeros((0, 6))
-        return Proof(status, cond.name, region, message, witness,
-                     cat(leaves_lo) if keep_leaves else np.zeros((0, 6)), cat(leaves_hi) if keep_leaves else np.zeros((0, 6)),
-                     cat(undecided_lo), cat(undecided_hi), stats)
-
-    while stack_lo:
-        lo, hi, depth = _pop_batch(stack_lo, stack_hi, stack_depth, batch_size)
-        stats.batches += 1
-        stats.boxes += len(lo)
-        stats.max_depth = max(stats.max_depth, int(depth.max(initial=0)))
-        bounds = cond.bound_boxes(lo, hi)
-        lower, smear, centre = bounds.lower, bounds.smear, bounds.probe_value
-        proven = lower >= 0
-        if keep_leaves and proven.any():
-            leaves_lo.append(lo[proven])
-            leaves_hi.append(hi[proven])
-        bad = centre.hi < 0
-        if bad.any():
-            i = int(np.argmin(np.where(bad, centre.hi, np.inf)))
-            return finish(Status.REFUTED, "counterexample found at a box probe point", Witness.from_point(bounds.probe[i], (centre.lo[i], centre.hi[i])))
-        rest = ~proven
-        if not rest.any():
-            continue
-        probe = bounds.probe[rest]
-        lo, hi, depth, smear = lo[rest], hi[rest], depth[rest], smear[rest]
-        centre_value = 0.5 * (centre.lo[rest] + centre.hi[rest])
-        k = min(4, len(lo))
-        idx = np.argpartition(centre_value, k - 1)[:k]
-        suspects.append((probe[idx], centre_value[idx], lo[idx], hi[idx]))
-        small = np.all((hi - lo <= delta) | ~splittable, axis=1)
-        if small.any():
-            undecided_lo.append(lo[small])
-            undecided_hi.append(hi[small])
-            lo, hi, depth, smear = lo[~small], hi[~small], depth[~small], smear[~small]
-        if len(lo):
-            axis = split_axis(lo, hi, smear, splittable, delta)
-            a_lo, a_hi, b_lo, b_hi = split(lo, hi, axis)
-            stack_lo.append(np.concatenate([a_lo, b_lo]))
-            stack_hi.append(np.concatenate([a_hi, b_hi]))
-            stack_depth.append(np.concatenate([depth + 1, depth + 1]))
-        over_time = time_limit is not None and time.perf_counter() - start > time_limit
-        if stats.boxes >= max_boxes or over_time or (stats.batches % 50 == 0 and suspects):
-            found = _local_search(cond, suspects)
-            suspects.clear()
-            if found is not None:
-                return finish(Status.REFUTED, "counterexample found by local search", found)
-            if stats.boxes >= max_boxes or over_time:
-                for l, h, _ in zip(stack_lo, stack_hi, stack_depth):
-                    undecided_lo.append(l)
-                    undecided_hi.append(h)
-                why = f"box budget of {max_boxes} exhausted" if stats.boxes >= max_boxes else f"time limit of {time_limit} s reached"
-                return finish(Status.INCONCLUSIVE, why)
-    if undecided_lo:
-        found = _local_search(cond, suspects)
-        if found is not None:
-            return finish(Status.REFUTED, "counterexample found by local search", found)
-        n = sum(len(u) for u in undecided_lo)
-        return finish(Status.INCONCLUSIVE, f"{n} boxes narrower than delta={delta} could be neither proven nor refuted")
-    return finish(Status.VERIFIED, f"every state satisfies {cond.name} >= 0")
-
-
-def _local_search(cond: RegionCondition, suspects: list) -> Witness | None:
-    if not suspects:
-        return None
-    x = np.concatenate([s[0] for s in suspects])
-    v = np.concatenate([s[1] for s in suspects])
-    lo = np.concatenate([s[2] for s in suspects])
-    hi = np.concatenate([s[3] for s in suspects])
-    order = np.argsort(v)[:8]
-    found = search_counterexample(cond, x[order], lo[order], hi[order])
-    if found is None:
-        return None
-    point, enc = found
-    return Witness.from_point(point, (enc.lo[0], enc.hi[0]))
-
-
-def split_axis(lo: np.ndarray, hi: np.ndarray, smear: np.ndarray, splittable: np.ndarray, delta: float) -> np.ndarray:
-    """The coordinate to bisect per box: largest smear among splittable coordinates wider than delta
-    (the widest such coordinate when no smear is informative)."""
-    open_ = splittable & (hi - lo > delta)
+def split_axis(lo: np.ndarray, hi: np.ndarray, smear: np.ndarray, splittable: np.ndarray, min_width: float) -> np.ndarray:
+    """The coordinate to bisect per box: largest smear among splittable coordinates wider than
+    ``min_width`` (the widest such coordinate when no smear is informative)."""
+    open_ = splittable & (hi - lo > min_width)
     score = np.where(open_, smear, -1.0)
     axis = np.argmax(score, axis=1)
     flat = score[np.arange(len(lo)), axis] <= 0
@@ -528,7 +486,7 @@ def split_axis(lo: np.ndarray, hi: np.ndarray, smear: np.ndarray, splittable: np
 
 
 def split(lo: np.ndarray, hi: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Bisect each box along its own ``axis``."""
+    """Bisect each box along its own ``axis``: returns (lo, hi) of both halves."""
     rows = np.arange(len(lo))
     mid = 0.5 * (lo[rows, axis] + hi[rows, axis])
     a_hi = hi.copy()
@@ -538,12 +496,83 @@ def split(lo: np.ndarray, hi: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray,
     return lo, a_hi, b_lo, hi
 
 
-def _pop_batch(stack_lo: list, stack_hi: list, stack_depth: list, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Take up to ``n`` boxes from the top of the stack (depth-first keeps memory bounded)."""
-    lo, hi, depth = stack_lo.pop(), stack_hi.pop(), stack_depth.pop()
-    if len(lo) > n:
-        stack_lo.append(lo[n:])
-        stack_hi.append(hi[n:])
-        stack_depth.append(depth[n:])
-        lo, hi, depth = lo[:n], hi[:n], depth[:n]
-    return lo, hi, depth
+def prove(
+    conditions: Conditions,
+    region: Region,
+    delta: float = 1e-7,
+    *,
+    condition: str = "y2",
+    max_boxes: int = 3_000_000,
+    batch_size: int = 8192,
+    time_limit: float | None = None,
+    keep_leaves: bool = True,
+    compiled: CompiledCondition | None = None,
+) -> Proof:
+    """Decide ``condition >= 0`` for every state of ``region``.
+
+    ``delta``: boxes narrower than this in every coordinate are not split further; if any
+    remain and no witness is found the result is Inconclusive. ``max_boxes`` and
+    ``time_limit`` bound the work (Inconclusive when exceeded).
+    """
+    delta = finite_number(delta, "delta", positive=True)
+    cond = compiled if compiled is not None else compile_condition(conditions, condition)
+    start = time.perf_counter()
+    stats = Statistics()
+    splittable = np.ones(cond.dim, bool)
+    lo, hi = cond.initial_boxes(region)
+    stack = [(lo, hi, np.zeros(len(lo), dtype=np.int64))]
+    leaves: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]] = []
+    undecided = 0
+    suspects: list[tuple[np.ndarray, np.ndarray]] = []
+    mode = "quadratic" if isinstance(cond, QuadraticCondition) else "generic"
+
+    def finish(status: Status, message: str, witness: Witness | None = None) -> Proof:
+        stats.seconds = time.perf_counter() - start
+        if keep_leaves and leaves:
+            l_lo, l_hi = np.concatenate([l[0] for l in leaves]), np.concatenate([l[1] for l in leaves])
+            l_mu = np.concatenate([l[2] for l in leaves]) if leaves[0][2] is not None else None
+        else:
+            l_lo = l_hi = np.zeros((0, cond.dim))
+            l_mu = np.zeros(0) if mode == "quadratic" else None
+        return Proof(status, cond.name, region, message, mode, tuple(cond.coordinates), witness, l_lo, l_hi, l_mu, undecided, stats)
+
+    while stack:
+        lo, hi, depth = stack.pop()
+        if len(lo) > batch_size:
+            stack.append((lo[batch_size:], hi[batch_size:], depth[batch_size:]))
+            lo, hi, depth = lo[:batch_size], hi[:batch_size], depth[:batch_size]
+        stats.batches += 1
+        stats.boxes += len(lo)
+        stats.max_depth = max(stats.max_depth, int(depth.max(initial=0)))
+        b = cond.bound(lo, hi, region)
+        bad = b.probe_value.hi < 0
+        if bad.any():
+            i = int(np.argmin(np.where(bad, b.probe_value.hi, np.inf)))
+            return finish(Status.REFUTED, "counterexample at a box probe", Witness.from_probe(cond, b.probe[i], (b.probe_value.lo[i], b.probe_value.hi[i])))
+        proven = b.lower >= 0
+        if keep_leaves and proven.any():
+            leaves.append((lo[proven], hi[proven], None if b.mu is None else b.mu[proven]))
+        rest = ~proven
+        lo, hi, depth, smear = lo[rest], hi[rest], depth[rest], b.smear[rest]
+        if mode == "generic" and len(lo):
+            order = np.argsort(0.5 * (b.probe_value.lo[rest] + b.probe_value.hi[rest]))[:4]
+            suspects.append(b.probe[rest][order])
+        small = np.all((hi - lo <= delta) | ~splittable, axis=1)
+        undecided += int(small.sum())
+        lo, hi, depth, smear = lo[~small], hi[~small], depth[~small], smear[~small]
+        if len(lo):
+            a_lo, a_hi, c_lo, c_hi = split(lo, hi, split_axis(lo, hi, smear, splittable, delta))
+            stack.append((np.concatenate([a_lo, c_lo]), np.concatenate([a_hi, c_hi]), np.concatenate([depth + 1, depth + 1])))
+        over_budget = stats.boxes >= max_boxes or (time_limit is not None and time.perf_counter() - start > time_limit)
+        if suspects and (over_budget or stats.batches % 50 == 0 or not stack):
+            found = _local_search(cond, np.concatenate(suspects), region)
+            suspects.clear()
+            if found is not None:
+                return finish(Status.REFUTED, "counterexample found by local search", found)
+        if over_budget and stack:
+            undecided += sum(len(s[0]) for s in stack)
+            why = f"box budget of {max_boxes} exhausted" if stats.boxes >= max_boxes else f"time limit of {time_limit} s reached"
+            return finish(Status.INCONCLUSIVE, f"{why} with {undecided} boxes undecided")
+    if undecided:
+        return finish(Status.INCONCLUSIVE, f"{undecided} boxes narrower than delta={delta} could be neither proven nor refuted")
+    return finish(Status.VERIFIED, f"every state satisfies {cond.name} >= 0")
