@@ -62,11 +62,16 @@ def verify(
     condition: str = typer.Option("y2", help="condition: y2 (GEBC), y1 (forward invariance), B, Bdot, Bddot"),
     delta: float = typer.Option(1e-7, help="smallest box width before giving up"),
     max_boxes: int = typer.Option(3_000_000, help="box budget"),
+    certificate: Optional[Path] = typer.Option(None, help="write a re-checkable certificate (JSON) here; with several controllers, one file each (NAME inserted before the suffix)"),
 ) -> None:
-    """Prove CONDITION >= 0 on a region, or refute it with a proven counterexample."""
+    """Prove CONDITION >= 0 on a region, or refute it with a proven counterexample.
+
+    Exit status: 0 Verified, 1 Refuted, 3 Inconclusive (the worst over the controllers).
+    """
     from .conditions import Conditions
     from .config import load_scenario
-    from .prover import Region, prove
+    from .prover import Region, compile_condition, prove
+    from .results import save_certificate
 
     try:
         sc = load_scenario(scenario)
@@ -74,8 +79,13 @@ def verify(
         ctrls = [sc.controller(controller)] if controller else sc.controllers
         codes = []
         for c in ctrls:
-            proof = prove(Conditions(sc.system, c, sc.barrier), region, delta, condition=condition, max_boxes=max_boxes, keep_leaves=False)
+            compiled = compile_condition(Conditions(sc.system, c, sc.barrier), condition)
+            proof = prove(compiled.conditions, region, delta, max_boxes=max_boxes, keep_leaves=certificate is not None, compiled=compiled)
             typer.echo(f"[{c.name}] {proof}")
+            if certificate is not None:
+                path = certificate if len(ctrls) == 1 else certificate.with_name(f"{certificate.stem}-{c.name}{certificate.suffix or '.json'}")
+                save_certificate(proof, compiled, path, scenario={"name": sc.name, "path": str(scenario), "controller": c.name, **sc.source})
+                typer.echo(f"  certificate: {path}")
             codes.append(0 if proof.verified else (1 if proof.refuted else 3))
     except (GebcError, ValueError) as err:
         _fail(err)

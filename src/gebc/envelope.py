@@ -296,7 +296,8 @@ def compute_envelope(
         atomic_write(stamp, fingerprint)
         for f in slice_dir.glob("*.json"):
             d = json.loads(f.read_text())
-            done[(d.pop("controller"), d["index"])] = SliceResult(**d)
+            name = d.pop("controller")
+            done[(name, d["index"])] = SliceResult(**d)
     start = time.perf_counter()
     for c in controllers:
         _JOBS[c.name] = EnvelopeJob(Conditions(system, c, barrier), settings)

@@ -260,7 +260,7 @@ class QuadraticCondition(CompiledCondition):
 
     @staticmethod
     def best_multiplier(M: np.ndarray, g: np.ndarray, c0: np.ndarray, shell: float | None) -> tuple[np.ndarray, np.ndarray]:
-        """Numerically best mu < min(lambda_min(M), 0) and the primal minimizer Omega(mu).
+        """A good mu < min(lambda_min(M), 0) and the primal minimizer Omega(mu*) at the best mu*.
 
         ``shell=None``: maximize the certified radius sqrt(F(mu) / -mu) (envelopes);
         ``shell=V``: maximize the bound mu V^2 + F(mu) on the sphere |Omega| = V (proofs).
@@ -285,8 +285,20 @@ class QuadraticCondition(CompiledCondition):
                 better = np.nan_to_num(f1, nan=-np.inf) >= np.nan_to_num(f2, nan=-np.inf)
                 b = np.where(better, t2, b)
                 a = np.where(better, a, t1)
-            mu = top - np.exp(0.5 * (a + b))
-            omega = -0.5 * np.einsum("mij,mj->mi", vec, beta / (lam - mu[:, None]))
+            t_best = 0.5 * (a + b)
+            mu_best = top - np.exp(t_best)
+            omega = -0.5 * np.einsum("mij,mj->mi", vec, beta / (lam - mu_best[:, None]))
+            # Back off from the singularity mu -> lambda_min while the bound stays nearly as good:
+            # a wider margin keeps M - mu I positive definite over the whole box, not just the
+            # centre. Proofs give up half their margin, envelopes 1e-4 of rho^2.
+            f_best = np.nan_to_num(objective(mu_best), nan=-np.inf)
+            target = f_best - (0.5 if shell is not None else 1e-4) * np.maximum(f_best, 0.0)
+            a, b = t_best, np.full(len(c0), math.log(1e8)) + np.log(scale)
+            for _ in range(50):
+                t = 0.5 * (a + b)
+                ok = np.nan_to_num(objective(top - np.exp(t)), nan=-np.inf) >= target
+                a, b = np.where(ok, t, a), np.where(ok, b, t)
+            mu = top - np.exp(a)
         return mu, omega
 
     # rigorous side ----------------------------------------------------------------------------

@@ -180,3 +180,61 @@ def atomic_write(path: Path, text: str) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text)
     os.replace(tmp, path)
+
+
+CERTIFICATE_FORMAT = "gebc-certificate/1"
+
+
+def certificate_dict(proof: Any, compiled: Any, scenario: dict | None = None) -> dict:
+    """A self-contained, re-checkable record of a :class:`~gebc.prover.Proof`.
+
+    It carries the condition itself (SymPy ``srepr`` over the evaluation variables) so that a
+    checker needs nothing of gebc's prover: for quadratic mode also M (upper triangle, row
+    order 11 12 13 22 23 33), g and c0 of ``y = Omega^T M Omega + g.Omega + c0`` over
+    (theta, polar, azimuth). Each leaf claims: ``M - mu I`` is positive definite and
+    ``mu omega_hi^2 + c0 - g^T (M - mu I)^-1 g / 4 >= 0`` on the leaf (quadratic mode), or
+    ``condition >= 0`` on the 6-D leaf (generic mode). A witness claims ``condition < 0`` at its
+    coordinates.
+    """
+    import sympy as sp
+
+    data: dict[str, Any] = {
+        "format": CERTIFICATE_FORMAT,
+        "status": str(proof.status),
+        "condition": proof.condition,
+        "mode": proof.mode,
+        "region": proof.region.as_dict(),
+        "box_coordinates": list(proof.coordinates),
+        "point_variables": [str(v) for v in compiled.point_program.variables],
+        "expression": sp.srepr(compiled.expression),
+        "chart": "xi = (sin(polar) cos(azimuth), sin(polar) sin(azimuth), cos(polar))"
+                 + ("; Omega = r (sin(polar_w) cos(azimuth_w), sin(polar_w) sin(azimuth_w), cos(polar_w))" if proof.mode == "generic" else "; Omega = (w1, w2, w3)"),
+        "statistics": proof.statistics.as_dict(),
+        "scenario": scenario or {},
+        "provenance": provenance(),
+    }
+    if proof.mode == "quadratic":
+        exprs = compiled.coefficient_program.expressions
+        data["quadratic"] = {"variables": [str(v) for v in compiled.coefficient_program.variables],
+                             "M": [sp.srepr(e) for e in exprs[:6]], "g": [sp.srepr(e) for e in exprs[6:9]], "c0": sp.srepr(exprs[9])}
+    if proof.verified:
+        data["leaves"] = {"lo": proof.leaves_lo.tolist(), "hi": proof.leaves_hi.tolist(),
+                          "mu": None if proof.leaves_mu is None else proof.leaves_mu.tolist()}
+    if proof.witness is not None:
+        data["witness"] = proof.witness.as_dict()
+    return data
+
+
+def save_certificate(proof: Any, compiled: Any, path: str | os.PathLike, scenario: dict | None = None) -> Path:
+    """Write :func:`certificate_dict` as JSON (floats round-trip exactly)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(p, json.dumps(certificate_dict(proof, compiled, scenario)))
+    return p
+
+
+def load_certificate(path: str | os.PathLike) -> dict:
+    data = json.loads(Path(path).read_text())
+    if data.get("format") != CERTIFICATE_FORMAT:
+        raise ValueError(f"{path}: not a gebc certificate (format {data.get('format')!r}, expected {CERTIFICATE_FORMAT!r})")
+    return data
