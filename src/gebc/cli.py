@@ -27,6 +27,8 @@ def envelope(
     delta: Optional[float] = typer.Option(None, help="precision on |Omega| (rad/s)"),
     jobs: int = typer.Option(1, "--jobs", "-j", help="worker processes deciding slices in parallel"),
     scheduler: Optional[str] = typer.Option(None, help="Dask scheduler address, to run slices on a cluster"),
+    backend: Optional[str] = typer.Option(None, help="decider of Algorithm 1's queries: gebc (default), z3, dreal or codac"),
+    dump_queries: Optional[Path] = typer.Option(None, help="write every Algorithm 1 query here as a dReal-dialect SMT-LIB2 file"),
     plot: bool = typer.Option(True, help="also write envelope.png / envelope.svg"),
     progress: bool = typer.Option(True, help="show a progress bar"),
 ) -> None:
@@ -38,7 +40,8 @@ def envelope(
 
     try:
         sc = load_scenario(scenario)
-        changes = {k: v for k, v in {"algorithm": algorithm, "slices": slices, "delta": delta}.items() if v is not None}
+        changes = {k: v for k, v in {"algorithm": algorithm, "slices": slices, "delta": delta, "backend": backend,
+                                     "dump_queries": None if dump_queries is None else str(dump_queries)}.items() if v is not None}
         settings = replace(sc.settings, **changes) if changes else sc.settings
         out_dir = out or Path("out") / scenario.stem
         result = compute_envelope(sc.system, sc.barrier, sc.controllers, settings, out_dir=out_dir, jobs=jobs, scheduler=scheduler,
@@ -63,6 +66,8 @@ def verify(
     delta: float = typer.Option(1e-7, help="smallest box width before giving up"),
     max_boxes: int = typer.Option(3_000_000, help="box budget"),
     certificate: Optional[Path] = typer.Option(None, help="write a re-checkable certificate (JSON) here; with several controllers, one file each (NAME inserted before the suffix)"),
+    backend: str = typer.Option("gebc", help="decider: gebc (rigorous branch and bound), z3 (exact, polynomial conditions), dreal (delta-complete, optional), codac (interval contractors)"),
+    timeout: float = typer.Option(60.0, help="per-query wall-clock limit for the z3 / dreal / codac backends (s)"),
 ) -> None:
     """Prove CONDITION >= 0 on a region, or refute it with a proven counterexample.
 
@@ -79,6 +84,13 @@ def verify(
         ctrls = [sc.controller(controller)] if controller else sc.controllers
         codes = []
         for c in ctrls:
+            if backend != "gebc":
+                from .backends import decide
+
+                result = decide(backend, Conditions(sc.system, c, sc.barrier), region, condition=condition, timeout=timeout)
+                typer.echo(f"[{c.name}] {result}")
+                codes.append({"Verified": 0, "Refuted": 1}.get(str(result.status), 3))
+                continue
             compiled = compile_condition(Conditions(sc.system, c, sc.barrier), condition)
             proof = prove(compiled.conditions, region, delta, max_boxes=max_boxes, keep_leaves=certificate is not None, compiled=compiled)
             typer.echo(f"[{c.name}] {proof}")
@@ -91,6 +103,38 @@ def verify(
         _fail(err)
         return
     raise typer.Exit(max(codes))
+
+
+@app.command("export-smt")
+def export_smt_command(
+    scenario: Path = typer.Argument(..., help="scenario TOML file"),
+    theta: tuple[float, float] = typer.Option(..., help="attitude error range A B (rad)"),
+    omega: tuple[float, float] = typer.Option(..., help="|Omega| range VA VB (rad/s)"),
+    controller: Optional[str] = typer.Option(None, help="controller name (default: the first)"),
+    condition: str = typer.Option("y2", help="condition to export"),
+    dialect: str = typer.Option("dreal", help="dreal (its function names) or smtlib (standard QF_NRA, polynomial conditions)"),
+    output: Optional[Path] = typer.Option(None, "-o", "--output", help="file to write (default: stdout)"),
+) -> None:
+    """Export the negated query over a region as SMT-LIB2 (sat = counterexample, unsat = verified)."""
+    from .backends.smtlib import export_smt
+    from .conditions import Conditions
+    from .config import load_scenario
+    from .prover import Region
+
+    try:
+        sc = load_scenario(scenario)
+        if dialect not in ("dreal", "smtlib"):
+            raise InputError("dialect", f"unknown dialect {dialect!r}", "use dreal or smtlib")
+        c = sc.controller(controller) if controller else sc.controllers[0]
+        text = export_smt(Conditions(sc.system, c, sc.barrier), Region(theta[0], theta[1], omega[0], omega[1]), condition=condition, dialect=dialect)
+    except (GebcError, ValueError) as err:
+        _fail(err)
+        return
+    if output is None:
+        typer.echo(text)
+    else:
+        output.write_text(text)
+        typer.echo(f"wrote {output} ({dialect} dialect, controller {c.name})")
 
 
 @app.command("plot")

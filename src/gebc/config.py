@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from .controllers import Controller, EulerPD, GeometricPD, paper_controller
-from .envelope import EnvelopeSettings
+from .envelope import BACKENDS, EnvelopeSettings
 from .errors import InputError
 from .model import AttitudeSystem, Barrier, Uncertainty
 
@@ -30,7 +30,7 @@ _CONTROLLER = {
     "euler_pd": {"name", "type", "output", "preset", "reading", "kp", "kd"},
     "geometric_pd": {"name", "type", "output", "kR", "kW", "J"},
 }
-_ALGORITHM = {"name", "slices", "delta", "theta_max", "theta_max_deg", "v_max", "grid", "max_boxes", "box_width"}
+_ALGORITHM = {"name", "slices", "delta", "theta_max", "theta_max_deg", "v_max", "grid", "max_boxes", "box_width", "backend"}
 
 
 @dataclass
@@ -152,6 +152,8 @@ def _settings(data: dict | None) -> EnvelopeSettings:
     kw: dict[str, Any] = {}
     if "name" in t:
         kw["algorithm"] = _string(t["name"], "algorithm.name", ("direct", "paper"))
+    if "backend" in t:
+        kw["backend"] = _string(t["backend"], "algorithm.backend", BACKENDS)
     for k in ("slices", "max_boxes"):
         if k in t:
             if isinstance(t[k], bool) or not isinstance(t[k], int):

@@ -27,10 +27,12 @@ from .intervals import Interval
 from .controllers import Controller
 from .model import AttitudeSystem, Barrier, finite_number
 from .parallel import run_tasks
-from .prover import CompiledCondition, Region, Witness, compile_condition, prove, split, split_axis
+from .prover import CompiledCondition, Region, Status, Witness, compile_condition, prove, split, split_axis
 from .results import ControllerEnvelope, EnvelopeResult, SliceResult, atomic_write
 
 Algorithm = Literal["direct", "paper"]
+#: Deciders for Algorithm 1's queries: gebc's prover, or an independent backend.
+BACKENDS = ("gebc", "z3", "dreal", "codac")
 
 
 @dataclass(frozen=True)
@@ -51,6 +53,8 @@ class EnvelopeSettings:
     grid: tuple[int, int] = (1, 1)
     max_boxes: int = 2_000_000
     box_width: float = 1e-7
+    backend: str = "gebc"
+    dump_queries: str | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.slices, int) or isinstance(self.slices, bool) or self.slices < 1:
@@ -70,10 +74,15 @@ class EnvelopeSettings:
         if not isinstance(self.max_boxes, int) or self.max_boxes < 1:
             raise InputError("algorithm.max_boxes", f"must be a positive integer, got {self.max_boxes!r}")
         finite_number(self.box_width, "algorithm.box_width", positive=True)
+        if self.backend not in BACKENDS:
+            raise InputError("algorithm.backend", f"unknown backend {self.backend!r}", f"choose one of {list(BACKENDS)}")
+        if self.backend != "gebc" and self.algorithm != "paper":
+            raise InputError("algorithm.backend", f"backend {self.backend!r} decides single queries", "use it with algorithm 'paper' (Algorithm 1); the direct envelope is gebc's own")
 
     def theta_limit(self, barrier: Barrier) -> float:
-        """theta_max, never beyond the safe set (acos(1 - D), rounded down)."""
-        safe = float(np.nextafter(np.nextafter(barrier.theta_safe, 0.0), 0.0))
+        """theta_max, never beyond the safe set: acos(1 - D) (1 - 1e-9), so that B >= 0 is provable
+        on the last slice despite rounding."""
+        safe = barrier.theta_safe * (1 - 1e-9)
         return safe if self.theta_max is None else min(self.theta_max, safe)
 
     def slice_edges(self, barrier: Barrier) -> np.ndarray:
@@ -181,8 +190,13 @@ def decide_slice(conditions: Conditions, rc: CompiledCondition, settings: Envelo
                        witness.as_dict() if witness is not None else None)
 
 
-def check_region(conditions: Conditions, rc: CompiledCondition, region: Region, settings: EnvelopeSettings):
-    """Algorithm 1's CheckSat, with Proposition 2's grid: the region holds iff every cell holds."""
+def check_region(conditions: Conditions, rc: CompiledCondition, region: Region, settings: EnvelopeSettings, query: int = 0):
+    """Algorithm 1's CheckSat, with Proposition 2's grid: the region holds iff every cell holds.
+
+    Each cell is decided by ``settings.backend`` (gebc's prover, or z3 / dReal / codac); with
+    ``settings.dump_queries`` every cell's query is also written there as a dReal-dialect
+    SMT-LIB2 file. Returns the first failing cell's result (or the last one) and the boxes used.
+    """
     n_theta, n_v = settings.grid
     th = np.linspace(region.theta_lo, region.theta_hi, n_theta + 1)
     vs = np.linspace(region.omega_lo, region.omega_hi, n_v + 1)
@@ -190,11 +204,21 @@ def check_region(conditions: Conditions, rc: CompiledCondition, region: Region, 
     for i in range(n_theta):
         for j in range(n_v):
             cell = Region(float(th[i]), float(th[i + 1]), float(vs[j]), float(vs[j + 1]))
-            proof = prove(conditions, cell, settings.box_width, compiled=rc, max_boxes=settings.max_boxes, keep_leaves=False)
-            boxes += proof.statistics.boxes
-            last = proof
-            if not proof.verified:
-                return proof, boxes
+            if settings.dump_queries:
+                from .backends.smtlib import write_smt
+
+                name = f"{_safe(rc.conditions.controller.name)}-theta{cell.theta_lo:.6f}-{cell.theta_hi:.6f}-omega{cell.omega_lo:.6f}-{cell.omega_hi:.6f}.smt2"
+                write_smt(conditions, cell, Path(settings.dump_queries) / name, dialect="dreal")
+            if settings.backend == "gebc":
+                result = prove(conditions, cell, settings.box_width, compiled=rc, max_boxes=settings.max_boxes, keep_leaves=False)
+                boxes += result.statistics.boxes
+            else:
+                from .backends import decide
+
+                result = decide(settings.backend, conditions, cell)
+            last = result
+            if result.status is not Status.VERIFIED:
+                return result, boxes
     return last, boxes
 
 
@@ -208,10 +232,10 @@ def bisect_slice(conditions: Conditions, rc: CompiledCondition, a: float, b: flo
     v_min, v_fail, witness = 0.0, None, None
     proof, n = check_region(conditions, rc, Region(a, b, 0.0, v_top), settings)
     boxes, queries = boxes + n, queries + 1
-    if proof.verified:
+    if proof.status is Status.VERIFIED:
         return v_top, None, boxes, None, queries, 0
     upper = v_top
-    if proof.refuted:
+    if proof.status is Status.REFUTED:
         v_fail, witness = proof.witness.omega_norm, proof.witness
     else:
         inconclusive += 1
@@ -219,11 +243,11 @@ def bisect_slice(conditions: Conditions, rc: CompiledCondition, a: float, b: flo
         mid = 0.5 * (v_min + upper)
         proof, n = check_region(conditions, rc, Region(a, b, v_min, mid), settings)
         boxes, queries = boxes + n, queries + 1
-        if proof.verified:
+        if proof.status is Status.VERIFIED:
             v_min = mid
         else:
             upper = mid
-            if proof.refuted:
+            if proof.status is Status.REFUTED:
                 if v_fail is None or proof.witness.omega_norm < v_fail:
                     v_fail, witness = proof.witness.omega_norm, proof.witness
             else:

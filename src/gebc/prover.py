@@ -299,6 +299,10 @@ class QuadraticCondition(CompiledCondition):
                 ok = np.nan_to_num(objective(top - np.exp(t)), nan=-np.inf) >= target
                 a, b = np.where(ok, t, a), np.where(ok, b, t)
             mu = top - np.exp(a)
+            # g = 0 (e.g. theta = 0): the minimizer lies along the eigenvector of lambda_min
+            reach = shell if shell is not None else np.sqrt(np.maximum(c0, 0.0) / np.maximum(-lam[:, 0], 1e-300))
+            flat = ~(np.linalg.norm(omega, axis=1) > 1e-12 * np.maximum(reach, 1e-300))
+            omega = np.where(flat[:, None], vec[:, :, 0] * np.reshape(reach, (-1, 1)), omega)
         return mu, omega
 
     # rigorous side ----------------------------------------------------------------------------

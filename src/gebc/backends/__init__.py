@@ -61,3 +61,23 @@ def proven_witness(compiled: CompiledCondition, theta: float, xi: np.ndarray, om
     if enc.hi[0] < 0:
         return Witness.from_probe(compiled, point, (float(enc.lo[0]), float(enc.hi[0])))
     return None
+
+
+def decide(backend: str, conditions, region, *, condition: str = "y2", timeout: float | None = None) -> BackendResult:
+    """Decide one query with the named independent backend ("z3", "dreal" or "codac")."""
+    kw = {} if timeout is None else {"timeout": timeout}
+    if backend == "z3":
+        from .z3 import decide_z3
+
+        return decide_z3(conditions, region, condition=condition, **kw)
+    if backend == "dreal":
+        from .dreal import decide_dreal
+
+        return decide_dreal(conditions, region, condition=condition, **kw)
+    if backend == "codac":
+        from .codac import decide_codac
+
+        return decide_codac(conditions, region, condition=condition, **kw)
+    from ..errors import InputError
+
+    raise InputError("backend", f"unknown backend {backend!r}", "choose gebc, z3, dreal or codac")

@@ -1,0 +1,179 @@
+"""Envelopes: Algorithm 1 and the direct bracket agree, certified values survive an independent
+falsifier, the theta -> 0 limit, resume after a kill, results on disk and plots."""
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+
+from gebc.conditions import STATE_SYMBOLS, Conditions
+from gebc.config import load_scenario
+from gebc.controllers import GeometricPD, paper_controller
+from gebc.envelope import EnvelopeSettings, compute_envelope
+from gebc.evaluators import FLOATS, Program
+from gebc.model import AttitudeSystem, Uncertainty
+from gebc.results import EnvelopeResult
+from helpers import PAPER_J, paper_barrier, random_unit
+
+SYSTEM = AttitudeSystem(PAPER_J, Uncertainty.box(0.3))
+BARRIER = paper_barrier()
+K1 = paper_controller("K1", reading="reordered")
+K2A = paper_controller("K2", output="acceleration", name="K2acc")
+EXAMPLES = os.path.join(os.path.dirname(__file__), "..", "examples")
+
+
+@pytest.fixture(scope="module")
+def small_runs():
+    settings = EnvelopeSettings(slices=3, delta=0.01, theta_max=0.45)
+    direct = compute_envelope(SYSTEM, BARRIER, [K1, K2A], settings, progress=False)
+    paper = compute_envelope(SYSTEM, BARRIER, [K1, K2A], replace(settings, algorithm="paper"), progress=False)
+    return settings, direct, paper
+
+
+def test_algorithm1_agrees_with_direct(small_runs):
+    settings, direct, paper = small_runs
+    d = settings.delta
+    for name in ("K1", "K2acc"):
+        for sd, sp_ in zip(direct[name].slices, paper[name].slices):
+            upper = sd.v_hi if sd.v_hi is not None else sd.v_lo
+            assert sd.v_lo - d - 1e-12 <= sp_.v_lo <= upper + 1e-12, (name, sd, sp_)
+            assert sd.v_hi is None or sd.v_hi - sd.v_lo <= d
+        # the monotone clip and the cap hold in both
+        for env in (direct[name], paper[name]):
+            values = env.values
+            assert np.all(np.diff(values) <= 0)
+            assert all(s.value <= s.cap + 1e-12 for s in env.slices)
+
+
+def y2_program(conditions):
+    return Program([conditions.y2], STATE_SYMBOLS)
+
+
+def falsify_slice(program, a, b, V, rng, samples=30_000, starts=12):
+    """Independent of the prover: dense sampling, then local minimization of y2 over the slice
+    with |Omega| <= V (Omega = V tanh|z| z/|z|, xi = u/|u|)."""
+    theta = rng.uniform(a, b, samples)
+    xi = random_unit(rng, samples)
+    r = V * rng.uniform(0, 1, samples) ** (1 / 3)
+    r[: samples // 4] = V
+    w = random_unit(rng, samples) * r[:, None]
+    vals = np.asarray(program.run(FLOATS, [theta, *xi.T, *w.T])[0])
+    best = float(vals.min())
+
+    def f(z):
+        t = a + (b - a) * (0.5 + 0.5 * math.tanh(z[0]))
+        u = z[1:4] / (np.linalg.norm(z[1:4]) + 1e-300)
+        n = np.linalg.norm(z[4:7]) + 1e-300
+        om = V * math.tanh(n) * z[4:7] / n
+        return float(program.run(FLOATS, [t, *u, *om])[0])
+
+    for i in np.argsort(vals)[:starts]:
+        t0 = math.atanh(np.clip(2 * (theta[i] - a) / max(b - a, 1e-300) - 1, -0.999, 0.999))
+        z0 = np.concatenate([[t0], xi[i], w[i] / max(r[i], 1e-9) * math.atanh(min(r[i] / V, 0.999))])
+        best = min(best, minimize(f, z0, method="Nelder-Mead", options={"maxiter": 600, "xatol": 1e-10, "fatol": 1e-12}).fun)
+    return best
+
+
+def test_certified_values_survive_independent_falsifier(small_runs):
+    _, direct, paper = small_runs
+    rng = np.random.default_rng(11)
+    for result in (direct, paper):
+        for ctrl in (K1, K2A):
+            program = y2_program(Conditions(SYSTEM, ctrl, BARRIER))
+            for s in result[ctrl.name].slices:
+                if s.value > 0:
+                    assert falsify_slice(program, s.theta_lo, s.theta_hi, s.value, rng) >= -1e-9, (ctrl.name, s)
+
+
+def test_upper_brackets_have_proven_witnesses(small_runs):
+    import mpmath
+    import sympy as sp
+
+    _, direct, _ = small_runs
+    for ctrl in (K1, K2A):
+        cond = Conditions(SYSTEM, ctrl, BARRIER)
+        f = sp.lambdify(STATE_SYMBOLS, cond.y2, modules="mpmath")
+        for s in direct[ctrl.name].slices:
+            if s.v_hi is None:
+                continue
+            w = s.witness
+            assert w["value_enclosure"][1] < 0
+            assert s.theta_lo <= w["theta"] <= s.theta_hi
+            assert abs(w["omega_norm"] - s.v_hi) < 1e-9
+            with mpmath.workdps(40):
+                xi = [mpmath.mpf(v) for v in w["xi"]]
+                n = mpmath.sqrt(sum(v * v for v in xi))
+                assert f(mpmath.mpf(w["theta"]), *[v / n for v in xi], *[mpmath.mpf(v) for v in w["omega"]]) < 0
+
+
+@pytest.mark.parametrize("controller", [K1, K2A, GeometricPD(0.005, 0.02, J=PAPER_J)], ids=["K1", "K2acc", "geometric"])
+def test_theta_to_zero_limit(controller):
+    # near theta = 0: y2 = lambda1 D - |Omega|^2 + O(theta), so V -> sqrt(lambda1 D) = 2.163...
+    settings = EnvelopeSettings(slices=1, delta=1e-4, theta_max=1e-5)
+    result = compute_envelope(SYSTEM, BARRIER, [controller], settings, progress=False)
+    limit = math.sqrt(BARRIER.lambda1 * BARRIER.D)
+    assert result.envelopes[0].slices[0].v_lo == pytest.approx(limit, abs=2e-3)
+
+
+def test_results_round_trip_and_plot(tmp_path, small_runs):
+    _, direct, _ = small_runs
+    direct.save(tmp_path)
+    back = EnvelopeResult.load(tmp_path / "envelope.json")
+    for a, b in zip(direct.envelopes, back.envelopes):
+        assert np.array_equal(a.values, b.values)
+        assert [s.v_hi for s in a.slices] == [s.v_hi for s in b.slices]
+    rows = (tmp_path / "envelope.csv").read_text().strip().splitlines()
+    assert len(rows) == 1 + 2 * 3
+    back.plot(tmp_path / "fig")
+    assert (tmp_path / "fig.png").stat().st_size > 10_000 and (tmp_path / "fig.svg").exists()
+    summary = back.summary()
+    assert "K1" in summary and "K2acc" in summary
+
+
+def test_resume_after_kill_gives_identical_result(tmp_path):
+    scenario = tmp_path / "s.toml"
+    text = open(os.path.join(EXAMPLES, "paper-gains-reordered.toml")).read()
+    scenario.write_text(text.replace("slices = 40", "slices = 8").replace("delta = 1e-3", "delta = 5e-3"))
+    cmd = [sys.executable, "-m", "gebc.cli", "envelope", str(scenario), "--no-plot", "--no-progress"]
+    # an uninterrupted reference
+    subprocess.run(cmd + ["--out", str(tmp_path / "ref")], check=True, capture_output=True)
+    # a run killed once some slices are finished
+    out = tmp_path / "run"
+    proc = subprocess.Popen(cmd + ["--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list((out / "slices").glob("*.json"))) < 3 if (out / "slices").exists() else time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    finished = sorted(p.name for p in (out / "slices").glob("*.json"))
+    assert 0 < len(finished) < 16 and not (out / "envelope.json").exists()
+    stamps = {p: (out / "slices" / p).stat().st_mtime_ns for p in finished}
+    subprocess.run(cmd + ["--out", str(out)], check=True, capture_output=True)
+    assert all((out / "slices" / p).stat().st_mtime_ns == t for p, t in stamps.items()), "finished slices were recomputed"
+    ref = json.loads((tmp_path / "ref" / "envelope.json").read_text())
+    got = json.loads((out / "envelope.json").read_text())
+    key = lambda d: [[(s["index"], s["v_lo"], s["v_hi"], s["value"]) for s in c["slices"]] for c in d["controllers"]]
+    assert key(got) == key(ref)
+
+
+def test_resume_refuses_a_different_scenario(tmp_path):
+    sc = load_scenario(os.path.join(EXAMPLES, "paper-gains-reordered.toml"))
+    settings = EnvelopeSettings(slices=2, delta=0.05, theta_max=0.1)
+    compute_envelope(sc.system, sc.barrier, sc.controllers[:1], settings, out_dir=tmp_path, progress=False)
+    with pytest.raises(ValueError, match="different scenario"):
+        compute_envelope(sc.system, sc.barrier, sc.controllers[:1], replace(settings, delta=0.01), out_dir=tmp_path, progress=False)
+
+
+def test_parallel_equals_serial():
+    settings = EnvelopeSettings(slices=4, delta=0.01, theta_max=0.3)
+    serial = compute_envelope(SYSTEM, BARRIER, [K1], settings, progress=False)
+    parallel = compute_envelope(SYSTEM, BARRIER, [K1], settings, progress=False, jobs=2)
+    assert np.array_equal(serial["K1"].values, parallel["K1"].values)
