@@ -188,12 +188,12 @@ def test_deleted_leaf_is_caught():
 
 def test_overlapping_leaf_is_caught():
     cert = certificate("K1-reordered", TRUE["K1-reordered"], "Verified")
-    # leaf 5 replaced by a copy of leaf 0 (same volume): the volumes add up, but there is an
-    # overlap and a gap
+    # a leaf replaced by a copy of another of the same volume: the volumes add up, but there is
+    # an overlap and a gap
     lo, hi = cert["leaves"]["lo"], cert["leaves"]["hi"]
     vol = lambda i: np.prod(np.subtract(hi[i], lo[i]))  # noqa: E731
-    assert vol(0) == vol(5)
-    lo[5], hi[5] = list(lo[0]), list(hi[0])
+    i, j = next((i, j) for i in range(len(lo)) for j in range(i + 1, len(lo)) if vol(i) == vol(j))
+    lo[j], hi[j] = list(lo[i]), list(hi[i])
     report = check_certificate(cert)
     assert not report.ok and "cover" in report.message, str(report)
 

@@ -15,6 +15,8 @@ def test_verify_verified_and_refuted(tmp_path):
     ok = runner.invoke(app, ["verify", REORDERED, "--theta", "0", "0.05", "--omega", "0", "1.5", "--certificate", str(tmp_path / "c.json")])
     assert ok.exit_code == 0, ok.output
     assert ok.output.count("Verified") == 2 and (tmp_path / "c-K1.json").exists()
+    checked = runner.invoke(app, ["check-certificate", str(tmp_path / "c-K1.json")])
+    assert checked.exit_code == 0 and "certificate OK" in checked.output, checked.output
     bad = runner.invoke(app, ["verify", REORDERED, "--theta", "0", "0.05", "--omega", "0", "2.5", "--controller", "K2"])
     assert bad.exit_code == 1, bad.output
     assert "Refuted" in bad.output and "witness" in bad.output

@@ -117,7 +117,7 @@ def test_upper_brackets_have_proven_witnesses(small_runs):
 @pytest.mark.parametrize("controller", [K1, K2A, GeometricPD(0.005, 0.02, J=PAPER_J)], ids=["K1", "K2acc", "geometric"])
 def test_theta_to_zero_limit(controller):
     # near theta = 0: y2 = lambda1 D - |Omega|^2 + O(theta), so V -> sqrt(lambda1 D) = 2.163...
-    settings = EnvelopeSettings(slices=1, delta=1e-4, theta_max=1e-5)
+    settings = EnvelopeSettings(slices=1, delta=1e-4, theta_max=1e-5, max_boxes=200_000)
     result = compute_envelope(SYSTEM, BARRIER, [controller], settings, progress=False)
     limit = math.sqrt(BARRIER.lambda1 * BARRIER.D)
     assert result.envelopes[0].slices[0].v_lo == pytest.approx(limit, abs=2e-3)

@@ -21,10 +21,9 @@ What is checked:
 A leaf whose natural arb enclosure is too wide is bisected (widest coordinate) up to
 ``max_splits`` times; it passes when all its pieces pass.
 
-The chart's angle ranges end at the real numbers 0, pi, -pi, but a certificate's leaves can
-only end at floats, and ``float(pi) < pi``. A leaf side at ``+-float(pi)`` is therefore
-evaluated out to the real ``+-pi`` (an arb ball of pi), so that the sliver between float(pi)
-and pi is covered too, and the check holds on the real chart.
+The chart's angle ranges must contain the real [0, pi] and [-pi, pi]: the leaves must tile
+[0, pi_up] x [-pi_up, pi_up] with pi_up = pi rounded up (what the prover covers). A leaf side
+at +-float(pi) (certificates of older versions) is still evaluated out to the real +-pi.
 
 Partial functions (sqrt, asin, acos) clip their argument ball to their domain, as gebc does:
 the certificate's expression is assumed defined at every real state (true of every expression
@@ -49,6 +48,8 @@ __all__ = ["CheckReport", "Failure", "check_certificate", "check_cover", "ArbPro
 
 CERTIFICATE_FORMAT = "gebc-certificate/1"  # the same string as gebc.results (not imported: no shared code)
 FLOAT_PI = math.pi
+#: The prover's charts end at pi rounded up, so that they cover the real [0, pi] x [-pi, pi].
+PI_UP = math.nextafter(math.pi, math.inf)
 _PREC = 80  # bits for arb midpoints; enclosure width is dominated by the dependency problem anyway
 
 
@@ -693,10 +694,10 @@ def _check(data: dict, max_splits: int, max_failures: int) -> CheckReport:
     lo, hi = leaves["lo"], leaves["hi"]
     report.leaves = len(lo)
     if mode == "quadratic":
-        chart_lo, chart_hi = [a, 0.0, -FLOAT_PI], [b, FLOAT_PI, FLOAT_PI]
+        chart_lo, chart_hi = [a, 0.0, -PI_UP], [b, PI_UP, PI_UP]
     else:
-        chart_lo = [a, 0.0, -FLOAT_PI, va, 0.0, -FLOAT_PI]
-        chart_hi = [b, FLOAT_PI, FLOAT_PI, vb, FLOAT_PI, FLOAT_PI]
+        chart_lo = [a, 0.0, -PI_UP, va, 0.0, -PI_UP]
+        chart_hi = [b, PI_UP, PI_UP, vb, PI_UP, PI_UP]
     covered, why = check_cover(lo, hi, chart_lo, chart_hi)
     report.coverage = why
     if not covered:

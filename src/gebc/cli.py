@@ -137,6 +137,22 @@ def export_smt_command(
         typer.echo(f"wrote {output} ({dialect} dialect, controller {c.name})")
 
 
+@app.command("check-certificate")
+def check_certificate_command(
+    certificate: Path = typer.Argument(..., help="certificate JSON written by gebc verify --certificate"),
+) -> None:
+    """Re-check a certificate with python-flint's arb ball arithmetic (no code shared with the prover)."""
+    from .certificate import check_certificate
+
+    try:
+        report = check_certificate(certificate)
+    except (OSError, ValueError, KeyError) as err:
+        _fail(err)
+        return
+    typer.echo(str(report))
+    raise typer.Exit(0 if report.ok else 1)
+
+
 @app.command("plot")
 def plot_command(
     result: Path = typer.Argument(..., help="envelope.json (or its directory)"),

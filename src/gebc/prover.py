@@ -87,8 +87,11 @@ def unit_vector(polar, azimuth, sin, cos) -> list:
 
 
 def _direction_pieces(polar_pieces: int = 4, azimuth_pieces: int = 8) -> list[tuple[float, float, float, float]]:
+    # the outer ends are pi rounded up, so the chart covers the real [0, pi] x [-pi, pi]
+    pi_up = float(np.nextafter(math.pi, np.inf))
     p = np.linspace(0.0, math.pi, polar_pieces + 1)
     a = np.linspace(-math.pi, math.pi, azimuth_pieces + 1)
+    p[-1], a[0], a[-1] = pi_up, -pi_up, pi_up
     return [(p[i], p[i + 1], a[j], a[j + 1]) for i in range(polar_pieces) for j in range(azimuth_pieces)]
 
 
@@ -259,50 +262,55 @@ class QuadraticCondition(CompiledCondition):
         return M, np.stack([g1, g2, g3], -1), c0
 
     @staticmethod
-    def best_multiplier(M: np.ndarray, g: np.ndarray, c0: np.ndarray, shell: float | None) -> tuple[np.ndarray, np.ndarray]:
-        """A good mu < min(lambda_min(M), 0) and the primal minimizer Omega(mu*) at the best mu*.
+    def best_multiplier(M: np.ndarray, g: np.ndarray, c0: np.ndarray, shell: float | None, margin: np.ndarray | float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """A good mu <= min(lambda_min(M) - margin, 0), and the primal minimizer Omega(mu*) at the
+        unconstrained best mu* (the exact closest violation at the centre, for the probe).
 
         ``shell=None``: maximize the certified radius sqrt(F(mu) / -mu) (envelopes);
         ``shell=V``: maximize the bound mu V^2 + F(mu) on the sphere |Omega| = V (proofs).
+        ``margin``: how far below the centre's lambda_min mu must stay for M - mu I to remain
+        positive definite over the whole box (Weyl: the spectral norm of the box's spread of M).
         """
         lam, vec = np.linalg.eigh(np.where(np.isfinite(M), M, 0.0))
         beta = np.einsum("mij,mi->mj", vec, np.where(np.isfinite(g), g, 0.0))  # components of g in the eigenbasis
-        top = np.minimum(lam[:, 0], 0.0)
         scale = 1.0 + np.abs(lam).max(axis=1) + np.linalg.norm(g, axis=1)
+        ratio = (math.sqrt(5) - 1) / 2
 
         def objective(mu: np.ndarray) -> np.ndarray:
             F = c0 - 0.25 * np.sum(beta**2 / (lam - mu[:, None]), axis=1)
-            return F / -mu if shell is None else mu * shell**2 + F
+            return np.nan_to_num(F / -mu if shell is None else mu * shell**2 + F, nan=-np.inf)
 
-        # golden-section search over mu = top - exp(t)
-        a = np.full(len(c0), math.log(1e-10)) + np.log(scale)
-        b = np.full(len(c0), math.log(1e8)) + np.log(scale)
-        ratio = (math.sqrt(5) - 1) / 2
-        with np.errstate(all="ignore"):
-            for _ in range(90):
+        def search(top: np.ndarray) -> np.ndarray:
+            """Golden-section search of the unimodal objective over mu = top - exp(t)."""
+            a = np.full(len(c0), math.log(1e-10)) + np.log(scale)
+            b = np.full(len(c0), math.log(1e8)) + np.log(scale)
+            for _ in range(80):
                 t1, t2 = b - ratio * (b - a), a + ratio * (b - a)
-                f1, f2 = objective(top - np.exp(t1)), objective(top - np.exp(t2))
-                better = np.nan_to_num(f1, nan=-np.inf) >= np.nan_to_num(f2, nan=-np.inf)
-                b = np.where(better, t2, b)
-                a = np.where(better, a, t1)
-            t_best = 0.5 * (a + b)
-            mu_best = top - np.exp(t_best)
-            omega = -0.5 * np.einsum("mij,mj->mi", vec, beta / (lam - mu_best[:, None]))
-            # Back off from the singularity mu -> lambda_min while the bound stays nearly as good:
-            # a wider margin keeps M - mu I positive definite over the whole box, not just the
-            # centre. Proofs give up half their margin, envelopes 1e-4 of rho^2.
-            f_best = np.nan_to_num(objective(mu_best), nan=-np.inf)
-            target = f_best - (0.5 if shell is not None else 1e-4) * np.maximum(f_best, 0.0)
-            a, b = t_best, np.full(len(c0), math.log(1e8)) + np.log(scale)
-            for _ in range(50):
-                t = 0.5 * (a + b)
-                ok = np.nan_to_num(objective(top - np.exp(t)), nan=-np.inf) >= target
-                a, b = np.where(ok, t, a), np.where(ok, b, t)
-            mu = top - np.exp(a)
+                better = objective(top - np.exp(t1)) >= objective(top - np.exp(t2))
+                a, b = np.where(better, a, t1), np.where(better, t2, b)
+            return 0.5 * (a + b)
+
+        with np.errstate(all="ignore"):
+            top = np.minimum(lam[:, 0], 0.0)
+            mu_star = top - np.exp(search(top))
+            omega = -0.5 * np.einsum("mij,mj->mi", vec, beta / (lam - mu_star[:, None]))
             # g = 0 (e.g. theta = 0): the minimizer lies along the eigenvector of lambda_min
             reach = shell if shell is not None else np.sqrt(np.maximum(c0, 0.0) / np.maximum(-lam[:, 0], 1e-300))
             flat = ~(np.linalg.norm(omega, axis=1) > 1e-12 * np.maximum(reach, 1e-300))
             omega = np.where(flat[:, None], vec[:, :, 0] * np.reshape(reach, (-1, 1)), omega)
+            # the multiplier actually used: below lambda_min by the box's margin, then backed off
+            # from the singularity while the bound stays nearly as good (proofs give up half their
+            # margin, envelopes 1e-6 of rho^2): a wider margin keeps M - mu I definite over the box
+            top = np.minimum(lam[:, 0] - 1.05 * margin, 0.0)
+            t_best = search(top)
+            f_best = objective(top - np.exp(t_best))
+            target = f_best - (0.5 if shell is not None else 1e-6) * np.maximum(f_best, 0.0)
+            a, b = t_best, np.full(len(c0), math.log(1e8)) + np.log(scale)
+            for _ in range(50):
+                t = 0.5 * (a + b)
+                ok = objective(top - np.exp(t)) >= target
+                a, b = np.where(ok, t, a), np.where(ok, b, t)
+            mu = top - np.exp(a)
         return mu, omega
 
     # rigorous side ----------------------------------------------------------------------------
@@ -321,14 +329,23 @@ class QuadraticCondition(CompiledCondition):
         F = c0 - q / (4.0 * det)
         return n11, a33, det, F
 
-    def _enclose_dual(self, lo: np.ndarray, hi: np.ndarray, mu: np.ndarray) -> tuple[np.ndarray, Enclosure]:
-        """(positive definiteness of M - mu I over each box, enclosure of F over each box)."""
+    def _coefficients(self, lo: np.ndarray, hi: np.ndarray) -> tuple[list, list, Interval, np.ndarray]:
+        """Interval gradients of M, g, c0 over the boxes, their values at the centres, the
+        offsets of the mean-value form, and the spectral-norm spread of M over each box."""
         mid, offsets = _centres(lo, hi)
-        mu_iv = Interval(mu)
         with np.errstate(all="ignore"):
             box = self.coefficient_program.run(gradients, gradients.Gradient.variables(lo, hi))
             box = [v if isinstance(v, gradients.Gradient) else gradients.Gradient(v, Interval(np.zeros((len(lo), 3)))) for v in box]
             at_centre = self.coefficient_program.run(intervals, [Interval(mid[:, i]) for i in range(3)])
+            width = [np.broadcast_to(v.value.hi - v.value.lo, (len(lo),)) for v in box[:6]]
+            # ||M(x) - M(centre)||_2 <= Frobenius norm of the entrywise widths
+            spread = np.sqrt(width[0] ** 2 + width[3] ** 2 + width[5] ** 2 + 2 * (width[1] ** 2 + width[2] ** 2 + width[4] ** 2))
+        return box, at_centre, offsets, np.where(np.isfinite(spread), spread, np.inf)
+
+    def _enclose_dual(self, box: list, at_centre: list, offsets: Interval, mu: np.ndarray) -> tuple[np.ndarray, Enclosure]:
+        """(positive definiteness of M - mu I over each box, enclosure of F over each box)."""
+        mu_iv = Interval(mu)
+        with np.errstate(all="ignore"):
             outs_box = self._dual(box, mu_iv)
             outs_centre = self._dual(at_centre, mu_iv)
             encs = [mean_value(b, c, offsets) for b, c in zip(outs_box, outs_centre)]
@@ -343,9 +360,10 @@ class QuadraticCondition(CompiledCondition):
         mid = np.minimum(np.maximum(0.5 * (lo + hi), lo), hi)
         vb = region.omega_hi
         M, g, c0 = self.float_form(mid)
-        mu, omega = self.best_multiplier(M, g, c0, shell=max(vb, 1e-300))
+        box, at_centre, offsets, spread = self._coefficients(lo, hi)
+        mu, omega = self.best_multiplier(M, g, c0, shell=max(vb, 1e-300), margin=spread)
         mu = np.where(np.isfinite(mu) & (mu < 0), mu, -1.0)
-        pd, F = self._enclose_dual(lo, hi, mu)
+        pd, F = self._enclose_dual(box, at_centre, offsets, mu)
         with np.errstate(all="ignore"):
             lower = (Interval(mu) * Interval(vb) ** 2 + Interval(F.lower)).lo
         lower = np.where(pd & np.isfinite(lower), lower, -np.inf)
@@ -363,9 +381,10 @@ class QuadraticCondition(CompiledCondition):
         and a probe just beyond the centre's first violation (the exact TRS minimizer)."""
         mid = np.minimum(np.maximum(0.5 * (lo + hi), lo), hi)
         M, g, c0 = self.float_form(mid)
-        mu, omega = self.best_multiplier(M, g, c0, shell=None)
+        box, at_centre, offsets, spread = self._coefficients(lo, hi)
+        mu, omega = self.best_multiplier(M, g, c0, shell=None, margin=spread)
         mu = np.where(np.isfinite(mu) & (mu < 0), mu, -1.0)
-        pd, F = self._enclose_dual(lo, hi, mu)
+        pd, F = self._enclose_dual(box, at_centre, offsets, mu)
         with np.errstate(all="ignore"):
             radius = intervals.sqrt(Interval(np.maximum(F.lower, 0.0)) / Interval(-mu)).lo
         radius = np.where(pd & (F.lower > 0) & np.isfinite(radius), radius, 0.0)
