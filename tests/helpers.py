@@ -39,3 +39,21 @@ def simulate(conditions: Conditions, d: np.ndarray, R0: np.ndarray, W0: np.ndarr
     sol = solve_ivp(rhs, (0.0, t), np.concatenate([R0.ravel(), W0]), method="DOP853", rtol=1e-13, atol=1e-14)
     y = sol.y[:, -1]
     return y[:9].reshape(3, 3), y[9:]
+
+
+def standard_cases() -> dict:
+    """Conditions the soundness tests share: Euler PD in two readings, a geometric PD with a
+    non-diagonal inertia and ball uncertainty, and a non-polynomial user law."""
+    import sympy as sp
+
+    from gebc.controllers import Controller, GeometricPD, paper_controller
+
+    system = AttitudeSystem(PAPER_J, Uncertainty.box(0.3))
+    return {
+        "K1-reordered": Conditions(system, paper_controller("K1", reading="reordered"), paper_barrier()),
+        "K2-acceleration": Conditions(system, paper_controller("K2", output="acceleration"), paper_barrier()),
+        "geometric-nondiagonal": Conditions(AttitudeSystem(NONDIAGONAL_J, Uncertainty.ball(0.2)), GeometricPD(0.005, 0.02, J=NONDIAGONAL_J), paper_barrier()),
+        "custom-nonpolynomial": Conditions(system, Controller.from_function(
+            lambda R, W: sp.Matrix([-2 * sp.atan2(R[2, 1], R[2, 2]) - 3 * sp.sin(W[0]), -2 * sp.asin(-R[2, 0]) - 3 * W[1], -R[1, 0] - 3 * W[2]]),
+            output="acceleration", name="custom"), paper_barrier()),
+    }

@@ -16,17 +16,10 @@ from gebc.controllers import Controller, GeometricPD, paper_controller
 from gebc.model import AttitudeSystem, Uncertainty
 from gebc.prover import Region, compile_condition, prove
 from gebc.results import certificate_dict, load_certificate, save_certificate
-from helpers import NONDIAGONAL_J, PAPER_J, paper_barrier
+from helpers import standard_cases, NONDIAGONAL_J, PAPER_J, paper_barrier
 
 SYSTEM = AttitudeSystem(PAPER_J, Uncertainty.box(0.3))
-CASES = {
-    "K1-reordered": Conditions(SYSTEM, paper_controller("K1", reading="reordered"), paper_barrier()),
-    "K2-acceleration": Conditions(SYSTEM, paper_controller("K2", output="acceleration"), paper_barrier()),
-    "geometric-nondiagonal": Conditions(AttitudeSystem(NONDIAGONAL_J, Uncertainty.ball(0.2)), GeometricPD(0.005, 0.02, J=NONDIAGONAL_J), paper_barrier()),
-    "custom-nonpolynomial": Conditions(SYSTEM, Controller.from_function(
-        lambda R, W: sp.Matrix([-2 * sp.atan2(R[2, 1], R[2, 2]) - 3 * sp.sin(W[0]), -2 * sp.asin(-R[2, 0]) - 3 * W[1], -R[1, 0] - 3 * W[2]]),
-        output="acceleration", name="custom"), paper_barrier()),
-}
+CASES = standard_cases()
 _COMPILED: dict = {}
 _CERTS: dict = {}
 

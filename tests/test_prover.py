@@ -16,17 +16,10 @@ from gebc import intervals
 from gebc.model import AttitudeSystem, Uncertainty
 from gebc.envelope import bracket_slice
 from gebc.prover import GenericCondition, QuadraticCondition, Region, Status, compile_condition, prove
-from helpers import NONDIAGONAL_J, PAPER_J, paper_barrier, random_unit
+from helpers import standard_cases, NONDIAGONAL_J, PAPER_J, paper_barrier, random_unit
 
 SYSTEM = AttitudeSystem(PAPER_J, Uncertainty.box(0.3))
-CASES = {
-    "K1-reordered": Conditions(SYSTEM, paper_controller("K1", reading="reordered"), paper_barrier()),
-    "K2-acceleration": Conditions(SYSTEM, paper_controller("K2", output="acceleration"), paper_barrier()),
-    "geometric-nondiagonal": Conditions(AttitudeSystem(NONDIAGONAL_J, Uncertainty.ball(0.2)), GeometricPD(0.005, 0.02, J=NONDIAGONAL_J), paper_barrier()),
-    "custom-nonpolynomial": Conditions(SYSTEM, Controller.from_function(
-        lambda R, W: sp.Matrix([-2 * sp.atan2(R[2, 1], R[2, 2]) - 3 * sp.sin(W[0]), -2 * sp.asin(-R[2, 0]) - 3 * W[1], -R[1, 0] - 3 * W[2]]),
-        output="acceleration", name="custom"), paper_barrier()),
-}
+CASES = standard_cases()
 
 
 def sample_states(rng, region: Region, n: int) -> np.ndarray:

@@ -81,3 +81,14 @@ def decide(backend: str, conditions, region, *, condition: str = "y2", timeout: 
     from ..errors import InputError
 
     raise InputError("backend", f"unknown backend {backend!r}", "choose gebc, z3, dreal or codac")
+
+
+def stop_worker(process, connection) -> None:
+    """Terminate a backend's worker process (then kill it if it ignores that) and close its pipe."""
+    if process.is_alive():
+        process.terminate()
+        process.join(2.0)
+        if process.is_alive():
+            process.kill()
+    process.join()
+    connection.close()

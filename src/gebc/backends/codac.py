@@ -32,7 +32,7 @@ import sympy as sp
 
 from ..conditions import Conditions
 from ..prover import Region, Status, compile_condition
-from . import BackendResult, proven_witness
+from . import BackendResult, proven_witness, stop_worker
 
 _VARS = sp.symbols("theta polar azimuth r polar_w azimuth_w", real=True)
 
@@ -202,13 +202,7 @@ def decide_codac(conditions: Conditions, region: Region, *, condition: str = "y2
     except EOFError:
         kind, payload = "error", f"worker exited with code {proc.exitcode}"
     finally:
-        if proc.is_alive():
-            proc.terminate()
-            proc.join(2.0)
-            if proc.is_alive():
-                proc.kill()
-        proc.join()
-        parent.close()
+        stop_worker(proc, parent)
 
     def result(status: Status, msg: str, witness=None, raw=None) -> BackendResult:
         return BackendResult(status, "codac", time.perf_counter() - start, msg, witness, raw or {})

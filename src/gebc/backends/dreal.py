@@ -26,7 +26,7 @@ import sympy as sp
 from ..conditions import OMEGA, STATE_SYMBOLS, THETA, XI, Conditions
 from ..errors import InputError
 from ..prover import Region, Status, compile_condition
-from . import BackendResult, proven_witness
+from . import BackendResult, proven_witness, stop_worker
 from .smtlib import _state_expression
 
 NAME = "dreal"
@@ -160,13 +160,7 @@ def decide_dreal(conditions: Conditions, region: Region, *, condition: str = "y2
         except EOFError:
             return result(Status.INCONCLUSIVE, f"dReal worker died (exit code {proc.exitcode})")
     finally:
-        if proc.is_alive():
-            proc.terminate()
-            proc.join(2.0)
-            if proc.is_alive():
-                proc.kill()
-        proc.join()
-        parent.close()
+        stop_worker(proc, parent)
     raw["answer"] = answer
     if answer == "error":
         raw["error"] = payload
