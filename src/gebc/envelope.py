@@ -180,7 +180,8 @@ def decide_slice(conditions: Conditions, rc: CompiledCondition, settings: Envelo
         queries, inconclusive = 1, 0
     else:
         v_lo, v_hi, boxes, witness, queries, inconclusive = bisect_slice(conditions, rc, a, b, v_top, settings)
-    if v_hi is None and v_lo >= v_top:
+    if v_hi is None and v_top - v_lo <= settings.delta * (1 + 1e-9):
+        # nothing fails below the cap (or v_max) by more than delta: that limit binds
         limit = "cap" if cap_lo <= settings.v_max else "v_max"
     elif settings.algorithm == "paper":
         limit = "y2" if inconclusive == 0 else "inconclusive"

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 COLORS = ["tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:olive"]
+LINESTYLES = ["-", "--", "-.", (0, (5, 1, 1, 1))]
 
 
 def plot_envelopes(result: Any, *, path: str | os.PathLike | None = None, ax: Any = None, title: str | None = None):
@@ -24,14 +25,14 @@ def plot_envelopes(result: Any, *, path: str | os.PathLike | None = None, ax: An
     own = ax is None
     if own:
         fig, ax = plt.subplots(figsize=(7, 4.5))
+    curves = []
     for k, env in enumerate(result.envelopes):
-        edges = np.degrees(env.theta_edges)
-        values = env.values
-        color = COLORS[k % len(COLORS)]
-        x = np.repeat(edges, 2)[1:-1]
-        y = np.repeat(values, 2)
-        ax.fill_between(x, 0, y, color=color, alpha=0.18, linewidth=0)
-        ax.plot(x, y, color=color, linewidth=1.8, label=f"{env.name} ({env.output})")
+        x = np.repeat(np.degrees(env.theta_edges), 2)[1:-1]
+        y = np.repeat(env.values, 2)
+        ax.fill_between(x, 0, y, color=COLORS[k % len(COLORS)], alpha=0.18, linewidth=0)
+        curves.append((x, y))
+    for k, (env, (x, y)) in enumerate(zip(result.envelopes, curves)):  # lines over all fills, distinct dashes where they coincide
+        ax.plot(x, y, color=COLORS[k % len(COLORS)], linewidth=1.8, linestyle=LINESTYLES[k % len(LINESTYLES)], label=f"{env.name} ({env.output})")
     b = result.barrier
     theta_hi = result.envelopes[0].theta_edges[-1]
     t = np.linspace(theta_hi / 400, theta_hi, 400)
