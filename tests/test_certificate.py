@@ -11,12 +11,10 @@ import sympy as sp
 from flint import arb
 
 from gebc.certificate import ArbProgram, ball, check_certificate, check_cover
-from gebc.conditions import Conditions
-from gebc.controllers import Controller, GeometricPD, paper_controller
 from gebc.model import AttitudeSystem, Uncertainty
 from gebc.prover import Region, compile_condition, prove
 from gebc.results import certificate_dict, load_certificate, save_certificate
-from helpers import standard_cases, NONDIAGONAL_J, PAPER_J, paper_barrier
+from helpers import standard_cases, PAPER_J
 
 SYSTEM = AttitudeSystem(PAPER_J, Uncertainty.box(0.3))
 CASES = standard_cases()

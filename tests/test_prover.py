@@ -9,14 +9,11 @@ import pytest
 import sympy as sp
 
 from gebc.conditions import STATE_SYMBOLS, Conditions
-from gebc.controllers import Controller, GeometricPD, paper_controller
 from gebc.evaluators import FLOATS, Program
-from gebc.intervals import Interval
-from gebc import intervals
 from gebc.model import AttitudeSystem, Uncertainty
 from gebc.envelope import bracket_slice
 from gebc.prover import GenericCondition, QuadraticCondition, Region, Status, compile_condition, prove
-from helpers import standard_cases, NONDIAGONAL_J, PAPER_J, paper_barrier, random_unit
+from helpers import standard_cases, PAPER_J, random_unit
 
 SYSTEM = AttitudeSystem(PAPER_J, Uncertainty.box(0.3))
 CASES = standard_cases()
