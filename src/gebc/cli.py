@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 from typing import Optional
@@ -25,7 +26,7 @@ def envelope(
     algorithm: Optional[str] = typer.Option(None, help="'direct' (default) or 'paper' (Algorithm 1)"),
     slices: Optional[int] = typer.Option(None, help="number of theta slices N"),
     delta: Optional[float] = typer.Option(None, help="precision on |Omega| (rad/s)"),
-    jobs: int = typer.Option(1, "--jobs", "-j", help="worker processes deciding slices in parallel"),
+    jobs: int = typer.Option(os.cpu_count() or 1, "--jobs", "-j", help="worker processes deciding slices in parallel (default: every core)"),
     scheduler: Optional[str] = typer.Option(None, help="Dask scheduler address, to run slices on a cluster"),
     backend: Optional[str] = typer.Option(None, help="decider of Algorithm 1's queries: gebc (default), z3, dreal or codac"),
     dump_queries: Optional[Path] = typer.Option(None, help="write every Algorithm 1 query here as a dReal-dialect SMT-LIB2 file"),
