@@ -171,7 +171,7 @@ def decide_slice(conditions: Conditions, rc: CompiledCondition, settings: Envelo
     edges = settings.slice_edges(conditions.barrier)
     a, b = float(edges[index - 1]), float(edges[index])
     start = time.perf_counter()
-    cap_lo, cap_hi = cap_bounds(conditions.barrier, b)
+    cap_lo, _ = cap_bounds(conditions.barrier, b)
     if not barrier_holds(conditions.barrier, b):
         return SliceResult(index, a, b, 0.0, 0.0, cap_lo, "barrier", 0, time.perf_counter() - start)
     v_top = min(settings.v_max, cap_lo)
@@ -191,7 +191,7 @@ def decide_slice(conditions: Conditions, rc: CompiledCondition, settings: Envelo
                        witness.as_dict() if witness is not None else None)
 
 
-def check_region(conditions: Conditions, rc: CompiledCondition, region: Region, settings: EnvelopeSettings, query: int = 0):
+def check_region(conditions: Conditions, rc: CompiledCondition, region: Region, settings: EnvelopeSettings):
     """Algorithm 1's CheckSat, with Proposition 2's grid: the region holds iff every cell holds.
 
     Each cell is decided by ``settings.backend`` (gebc's prover, or z3 / dReal / codac); with
