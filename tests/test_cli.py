@@ -42,3 +42,16 @@ def test_envelope_and_plot(tmp_path):
         assert (tmp_path / "o" / f).exists()
     r = runner.invoke(app, ["plot", str(tmp_path / "o" / "envelope.json"), "--out", str(tmp_path / "again")])
     assert r.exit_code == 0 and (tmp_path / "again.png").exists()
+
+
+def test_algorithm1_dumps_every_query(tmp_path):
+    scenario = tmp_path / "s.toml"
+    text = open(REORDERED).read().replace("slices = 40", "slices = 1\ntheta_max = 0.05").replace('name = "direct"', 'name = "paper"').replace("delta = 1e-3", "delta = 0.5")
+    scenario.write_text(text)
+    dump = tmp_path / "queries"
+    r = runner.invoke(app, ["envelope", str(scenario), "--out", str(tmp_path / "o"), "--dump-queries", str(dump), "--no-plot", "--no-progress", "--jobs", "1"])
+    assert r.exit_code == 0, r.output
+    files = sorted(dump.glob("*.smt2"))
+    result = __import__("json").loads((tmp_path / "o" / "envelope.json").read_text())
+    assert len(files) == sum(s["queries"] for c in result["controllers"] for s in c["slices"]) > 0
+    assert all("(check-sat)" in f.read_text() for f in files)

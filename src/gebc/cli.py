@@ -47,7 +47,7 @@ def envelope(
         out_dir = out or Path("out") / scenario.stem
         result = compute_envelope(sc.system, sc.barrier, sc.controllers, settings, out_dir=out_dir, jobs=jobs, scheduler=scheduler,
                                   progress=progress, scenario={"name": sc.name, "path": str(scenario), **sc.source})
-    except (GebcError, ValueError) as err:
+    except (GebcError, ValueError, OSError) as err:
         _fail(err)
         return
     typer.echo(result.summary())

@@ -363,5 +363,6 @@ def export_smt(conditions: Conditions, region, *, condition: str = "y2", dialect
 def write_smt(conditions: Conditions, region, path: str | Path, *, condition: str = "y2", dialect: str = "smtlib") -> Path:
     """Write :func:`export_smt`'s script to ``path`` (returned)."""
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(export_smt(conditions, region, condition=condition, dialect=dialect))
     return path
