@@ -10,12 +10,10 @@ import sympy as sp
 
 from gebc.conditions import STATE_SYMBOLS, Conditions
 from gebc.evaluators import FLOATS, Program
-from gebc.model import AttitudeSystem, Uncertainty
 from gebc.envelope import bracket_slice
 from gebc.prover import GenericCondition, QuadraticCondition, Region, Status, compile_condition, prove
-from helpers import standard_cases, PAPER_J, random_unit
+from helpers import standard_cases, random_unit
 
-SYSTEM = AttitudeSystem(PAPER_J, Uncertainty.box(0.3))
 CASES = standard_cases()
 
 

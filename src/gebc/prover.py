@@ -114,23 +114,21 @@ class BoxBounds:
 
 @dataclass
 class Enclosure:
-    """Rigorous bounds of one expression over a batch of boxes (tighter of natural and mean-value)."""
+    """Rigorous lower bounds of one expression over a batch of boxes (tighter of natural and mean-value)."""
 
     lower: np.ndarray
-    upper: np.ndarray
     grad: Interval  # (m, dim)
 
 
 def mean_value(g: gradients.Gradient, centre: Interval, offsets: Interval) -> Enclosure:
-    """Intersect the natural extension ``g.value`` with ``centre + grad . offsets``."""
+    """Lower bound: the larger of the natural extension ``g.value`` and ``centre + grad . offsets``."""
     m, dim = offsets.shape
     grad = Interval(np.broadcast_to(g.grad.lo, (m, dim)), np.broadcast_to(g.grad.hi, (m, dim)))
     total = Interval(np.broadcast_to(centre.lo, (m,)), np.broadcast_to(centre.hi, (m,)))
     for i in range(dim):
         total = total + grad[:, i] * offsets[:, i]
     lo = np.fmax(np.broadcast_to(g.value.lo, (m,)), total.lo)  # fmax ignores a NaN side
-    hi = np.fmin(np.broadcast_to(g.value.hi, (m,)), total.hi)
-    return Enclosure(np.where(np.isnan(lo), -np.inf, lo), np.where(np.isnan(hi), np.inf, hi), grad)
+    return Enclosure(np.where(np.isnan(lo), -np.inf, lo), grad)
 
 
 def _magnitude(x: Interval) -> np.ndarray:
