@@ -24,6 +24,10 @@ XI = sp.Matrix(sp.symbols("xi1:4", real=True))
 OMEGA = sp.Matrix(sp.symbols("w1:4", real=True))
 #: The state variables of the symbolic conditions, in order.
 STATE_SYMBOLS: tuple[sp.Symbol, ...] = (THETA, *XI, *OMEGA)
+#: A free command (the safety filter's decision variable), in the units of ``output``.
+COMMAND = sp.Matrix(sp.symbols("u1:4", real=True))
+#: An explicit disturbance ``d = J^-1 Delta`` (rad/s^2), used instead of the worst case.
+DISTURBANCE = sp.Matrix(sp.symbols("d1:4", real=True))
 
 
 def rodrigues(c: sp.Expr, s: sp.Expr, xi: sp.Matrix) -> sp.Matrix:
@@ -45,19 +49,29 @@ class Conditions:
     controller: Controller
     barrier: Barrier
 
-    def angular_acceleration(self, R: sp.Matrix, Omega: sp.Matrix) -> sp.Matrix:
-        """Nominal ``Omegadot = J^-1 (J Omega x Omega + tau)`` (uncertainty excluded)."""
+    def angular_acceleration(self, R: sp.Matrix, Omega: sp.Matrix, command: sp.Matrix | None = None,
+                             output: str | None = None) -> sp.Matrix:
+        """Nominal ``Omegadot = J^-1 (J Omega x Omega + tau)`` (uncertainty excluded).
+
+        ``command`` replaces the controller's law ``u(R, Omega)`` (the safety filter's free
+        input); ``output`` says whether it is a torque or an angular acceleration (default:
+        the controller's convention).
+        """
         J = self.system.J_exact
         Jinv = J.inv()
-        u = self.controller.symbolic(R, Omega)
-        applied = Jinv * u if self.controller.output == "torque" else u
+        u = self.controller.symbolic(R, Omega) if command is None else command
+        output = output or self.controller.output
+        applied = Jinv * u if output == "torque" else u
         return Jinv * (J * Omega).cross(Omega) + applied
 
-    def expressions(self, theta: sp.Expr, xi: sp.Matrix, Omega: sp.Matrix, omega_sq: sp.Expr, xi_dot_omega: sp.Expr | None = None) -> dict[str, sp.Expr]:
+    def expressions(self, theta: sp.Expr, xi: sp.Matrix, Omega: sp.Matrix, omega_sq: sp.Expr, xi_dot_omega: sp.Expr | None = None,
+                    *, command: sp.Matrix | None = None, output: str | None = None, disturbance: sp.Matrix | None = None) -> dict[str, sp.Expr]:
         """B, Bdot, Bddot (worst case over the uncertainty), y1, y2.
 
         ``omega_sq`` (and optionally ``xi_dot_omega``) let a caller whose coordinates make
         |Omega|^2 and xi.Omega simple pass those forms instead of the expanded products.
+        ``command`` (with ``output``) frees the controller's command; ``disturbance`` puts an
+        explicit ``d = J^-1 Delta`` where the worst case over the uncertainty set stands.
         """
         c, s = sp.cos(theta), sp.sin(theta)
         D = self.barrier.exact_D
@@ -65,14 +79,18 @@ class Conditions:
         R = rodrigues(c, s, xi)
         if xi_dot_omega is None:
             xi_dot_omega = (xi.T * Omega)[0]
-        Omegadot = self.angular_acceleration(R, Omega)
+        Omegadot = self.angular_acceleration(R, Omega, command, output)
+        if disturbance is None:
+            disturbance_term = self.system.uncertainty.worst_case(s, xi)
+        else:
+            disturbance_term = -s * (xi.T * disturbance)[0]
         B = D - (1 - c)
         Bdot = -s * xi_dot_omega
         Bddot = (
             -(c + 1) / 2 * omega_sq
             - (c - 1) / 2 * xi_dot_omega**2
             - s * (xi.T * Omegadot)[0]
-            + self.system.uncertainty.worst_case(s, xi)
+            + disturbance_term
         )
         y1 = Bdot + self.barrier.exact_mu1 * B
         y2 = Bddot + l2 * Bdot + l1 * B
@@ -86,6 +104,25 @@ class Conditions:
         if name not in CONDITION_NAMES:
             raise KeyError(f"unknown condition {name!r}; choose one of {CONDITION_NAMES}")
         return self._state[name]
+
+    def command_affine(self, output: str | None = None) -> tuple[sp.Expr, sp.Matrix]:
+        """``(a, b)`` with ``y2 = a(x) + b(x) . u`` for a free command ``u`` (the CBF-QP's
+        constraint), derived from the same expression as the proof's y2.
+
+        ``output`` gives the units of ``u`` (``"torque"`` or ``"acceleration"``; default the
+        controller's). Raises if y2 is not affine in ``u``, which the dynamics rule out.
+        """
+        y2 = self.expressions(THETA, XI, OMEGA, sum(w**2 for w in OMEGA), command=COMMAND, output=output)["y2"]
+        b = sp.Matrix([sp.diff(y2, u) for u in COMMAND])
+        if any(sp.diff(bi, u) != 0 for bi in b for u in COMMAND):
+            raise ValueError("y2 is not affine in the command")
+        a = y2.subs({u: 0 for u in COMMAND})
+        return a, b
+
+    def gradient(self) -> sp.Matrix:
+        """``g`` with ``Bdot = g . Omega`` (body-frame gradient of B): the direction the
+        worst-case disturbance pushes against."""
+        return sp.Matrix([sp.diff(self["Bdot"], w) for w in OMEGA])
 
     @property
     def y2(self) -> sp.Expr:

@@ -1,0 +1,266 @@
+"""The attitude CBF-QP safety filter, and the envelope lookup that lets it skip the QP.
+
+The filter solves (MATH.md, "the filter's constraint")::
+
+    tau = argmin 1/2 |tau - tau_nom|^2
+          s.t.  a(x) + b(x) . tau >= margin          (robust GEBC: y2 >= 0, worst case over d)
+                -tau_max <= tau <= tau_max           (per-axis torque bounds, optional)
+
+where ``y2 = a + b . tau`` is the proof's y2 with the command left free: ``a`` and ``b`` are
+derived by SymPy from :meth:`gebc.conditions.Conditions.command_affine`, never retyped. The
+decision variable is the physical torque (an acceleration controller's command is mapped
+through ``tau = J u``), so bounds and the quadrotor's QP speak one unit.
+
+Per state the filter takes the cheapest exact path:
+
+1. *skip*: inside the certified envelope of this very controller (proven ``y2 >= 0`` for the
+   nominal law there) with ``tau_nom`` inside the bounds: ``tau = tau_nom``, nothing evaluated;
+2. *inactive*: ``tau_nom`` satisfies the constraint and the bounds, so it is the QP's optimum;
+3. *closed form* (no bounds): ``tau_nom + max(0, margin - a - b.tau_nom) b / |b|^2``;
+4. *QP* (bounds): solved with a QP library through ``qpsolvers`` (default ``daqp``, measured
+   fastest on these 3-variable QPs by ``benchmarks/filter.py``);
+5. *infeasible* (``max over the bounds of b.tau < margin - a``, decided exactly before any
+   solver runs): the documented fallback is the least-violating bounded torque, i.e. the limit
+   of the slack QP ``min 1/2 |tau - tau_nom|^2 + rho/2 s^2, a + b.tau + s >= margin`` as
+   ``rho -> inf``, computed exactly (``tau_max sign(b)``; a large finite rho makes these QPs
+   too ill-conditioned for every solver measured). The step is flagged ``infeasible``.
+
+``margin`` (default 1e-9) keeps the solver's tolerance on the safe side of the constraint.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+import sympy as sp
+
+from . import so3
+from .conditions import Conditions, STATE_SYMBOLS
+from .errors import InputError
+from .model import finite_vector
+
+QP_SOLVERS: tuple[str, ...] = ("daqp", "quadprog", "proxqp", "osqp", "clarabel")
+DEFAULT_SOLVER = "daqp"
+
+
+def compile_state_function(expressions: Sequence[sp.Expr]):
+    """Float evaluator of expressions over (theta, xi1..3, w1..3), vectorized (numpy, CSE'd)."""
+    return sp.lambdify(list(STATE_SYMBOLS), list(expressions), modules="numpy", cse=True)
+
+
+def state_arguments(R: np.ndarray, W: np.ndarray) -> list[np.ndarray]:
+    """(theta, xi1, xi2, xi3, w1, w2, w3) columns of a batch of states."""
+    theta, xi = so3.log(R)
+    return [theta, xi[..., 0], xi[..., 1], xi[..., 2], W[..., 0], W[..., 1], W[..., 2]]
+
+
+def _columns(values: Sequence[Any], n: int) -> np.ndarray:
+    return np.stack([np.broadcast_to(np.asarray(v, dtype=float), (n,)) for v in values], -1)
+
+
+class AttitudeConstraint:
+    """``y2 = a(x) + b(x) . tau`` and the barrier gradient ``g(x)`` (``Bdot = g . Omega``) as
+    vectorized float functions of (R, Omega), from the one symbolic definition."""
+
+    def __init__(self, conditions: Conditions):
+        self.conditions = conditions
+        a, b = conditions.command_affine(output="torque")
+        self._ab = compile_state_function([a, *b])
+        self._g = compile_state_function(list(conditions.gradient()))
+        self._B = compile_state_function([conditions["B"]])
+
+    def __call__(self, R: np.ndarray, W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        n = len(W)
+        out = _columns(self._ab(*state_arguments(R, W)), n)
+        return out[:, 0], out[:, 1:]
+
+    def gradient(self, R: np.ndarray, W: np.ndarray) -> np.ndarray:
+        return _columns(self._g(*state_arguments(R, W)), len(W))
+
+    def barrier(self, R: np.ndarray) -> np.ndarray:
+        theta, _ = so3.log(R)
+        return self.conditions.barrier.D - (1.0 - np.cos(theta))
+
+
+@dataclass
+class CertifiedRegion:
+    """The certified envelope of one controller as a constant-time membership test:
+    ``(theta, |Omega|)`` is inside iff ``theta <= theta_edges[-1]`` and ``|Omega| <= V_n`` of its slice."""
+
+    controller: str
+    theta_edges: np.ndarray
+    values: np.ndarray
+
+    @classmethod
+    def from_envelope(cls, result: Any, conditions: Conditions) -> "CertifiedRegion":
+        """The region of ``conditions.controller`` in an :class:`~gebc.results.EnvelopeResult`,
+        after checking that the envelope was proven for this controller, inertia, uncertainty
+        and barrier (an :class:`InputError` says what differs)."""
+        name = conditions.controller.name
+        try:
+            env = result[name]
+        except KeyError:
+            raise InputError("filter.envelope", f"the envelope has no controller named {name!r}",
+                             f"it has {[e.name for e in result.envelopes]}; compute one with gebc envelope") from None
+        problems = envelope_mismatch(result, env, conditions)
+        if problems:
+            raise InputError("filter.envelope", f"the envelope of {name!r} was proven for another model: {'; '.join(problems)}",
+                             "recompute it with gebc envelope on this scenario")
+        return cls(name, np.asarray(env.theta_edges, dtype=float), np.asarray(env.values, dtype=float))
+
+    def contains(self, theta: np.ndarray, omega_norm: np.ndarray) -> np.ndarray:
+        theta = np.asarray(theta, dtype=float)
+        index = np.clip(np.searchsorted(self.theta_edges, theta, side="left") - 1, 0, len(self.values) - 1)
+        return (theta <= self.theta_edges[-1]) & (np.asarray(omega_norm) <= self.values[index])
+
+    def value(self, theta: np.ndarray) -> np.ndarray:
+        """Certified |Omega| at ``theta`` (0 beyond the last slice)."""
+        theta = np.asarray(theta, dtype=float)
+        index = np.clip(np.searchsorted(self.theta_edges, theta, side="left") - 1, 0, len(self.values) - 1)
+        return np.where(theta <= self.theta_edges[-1], self.values[index], 0.0)
+
+
+def envelope_mismatch(result: Any, env: Any, conditions: Conditions) -> list[str]:
+    """What differs between the model an envelope was proven for and ``conditions``."""
+    ctrl, system, barrier = conditions.controller, conditions.system, conditions.barrier
+    problems = []
+    if env.output != ctrl.output:
+        problems.append(f"output {env.output!r} != {ctrl.output!r}")
+    if _plain(env.parameters) != _plain(ctrl.parameters):
+        problems.append(f"gains {env.parameters} != {ctrl.parameters}")
+    for key in ("D", "lambda1", "lambda2", "cap_mu1"):
+        if result.barrier.get(key) != getattr(barrier, key):
+            problems.append(f"barrier.{key} {result.barrier.get(key)!r} != {getattr(barrier, key)!r}")
+    proven = result.scenario.get("system", {})
+    if "J" in proven:
+        J = np.asarray(proven["J"], dtype=float)
+        J = np.diag(J) if J.shape == (3,) else J
+        if not np.array_equal(J, system.J_array):
+            problems.append(f"inertia {J.tolist()} != {system.J_array.tolist()}")
+    else:
+        problems.append("the envelope does not record its inertia")
+    unc = proven.get("uncertainty", {"kind": "none"})
+    values = unc.get("bounds", unc.get("radius", unc.get("vector", [])))
+    values = [values] * 3 if isinstance(values, (int, float)) and unc.get("kind") == "box" else values
+    values = [values] if isinstance(values, (int, float)) else values
+    if unc.get("kind", "none") != system.uncertainty.kind or [float(v) for v in values] != list(system.uncertainty.values):
+        problems.append(f"uncertainty {unc} != {system.uncertainty.describe()}")
+    return problems
+
+
+def _plain(parameters: dict) -> dict:
+    return {k: ([float(x) for x in v] if isinstance(v, (list, tuple)) else v) for k, v in parameters.items()}
+
+
+@dataclass
+class FilterOutput:
+    """One batch of filter decisions: the torque applied and how it was obtained (per run)."""
+
+    tau: np.ndarray           # (N, 3) applied torque
+    tau_nominal: np.ndarray   # (N, 3)
+    skipped: np.ndarray       # inside the certified envelope: nothing evaluated
+    active: np.ndarray        # tau != tau_nom (the filter intervened)
+    infeasible: np.ndarray    # no bounded torque satisfies the constraint: least-violation fallback used
+    y2: np.ndarray            # a + b . tau at the applied torque (NaN where skipped)
+
+    @property
+    def solver_violation(self) -> np.ndarray:
+        """Feasible steps where the solver's torque still gives y2 < 0 (an iterative solver's
+        tolerance; never seen with the default active-set solver)."""
+        return ~self.infeasible & (self.y2 < 0)
+
+    @property
+    def correction(self) -> np.ndarray:
+        return np.linalg.norm(self.tau - self.tau_nominal, axis=-1)
+
+
+@dataclass
+class AttitudeFilter:
+    """CBF-QP safety filter around a nominal attitude controller (see the module docstring).
+
+    ``tau_max`` are per-axis torque bounds (N m) or ``None``; ``region`` a
+    :class:`CertifiedRegion` of this controller, used to skip the QP; ``skip_refused`` a
+    reason to ignore the region (for example a tracking reference the envelope did not verify).
+    """
+
+    conditions: Conditions
+    tau_max: np.ndarray | None = None
+    solver: str = DEFAULT_SOLVER
+    region: CertifiedRegion | None = None
+    margin: float = 1e-9
+    skip_refused: str | None = None
+    constraint: AttitudeConstraint = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.tau_max is not None:
+            self.tau_max = np.asarray(finite_vector(self.tau_max, "filter.torque_max"), dtype=float)
+            if np.any(self.tau_max <= 0):
+                raise InputError("filter.torque_max", f"bounds must be > 0 N m, got {self.tau_max.tolist()}")
+        if self.solver not in QP_SOLVERS:
+            raise InputError("filter.solver", f"unknown QP solver {self.solver!r}", f"choose one of {list(QP_SOLVERS)}")
+        self.constraint = AttitudeConstraint(self.conditions)
+
+    @property
+    def skipping(self) -> bool:
+        return self.region is not None and self.skip_refused is None
+
+    def __call__(self, R: np.ndarray, W: np.ndarray, tau_nominal: np.ndarray) -> FilterOutput:
+        R, W = np.asarray(R, dtype=float), np.asarray(W, dtype=float)
+        tau_nom = np.asarray(tau_nominal, dtype=float)
+        n = len(W)
+        tau = tau_nom.copy()
+        y2 = np.full(n, np.nan)
+        infeasible = np.zeros(n, dtype=bool)
+        in_bounds = np.ones(n, dtype=bool) if self.tau_max is None else np.all(np.abs(tau_nom) <= self.tau_max, axis=-1)
+        skipped = np.zeros(n, dtype=bool)
+        if self.skipping:
+            theta = np.arccos(np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0))
+            skipped = in_bounds & self.region.contains(theta, np.linalg.norm(W, axis=-1))
+        todo = np.flatnonzero(~skipped)
+        if len(todo):
+            a, b = self.constraint(R[todo], W[todo])
+            value = a + np.einsum("ij,ij->i", b, tau_nom[todo])
+            fine = (value >= self.margin) & in_bounds[todo]
+            y2[todo[fine]] = value[fine]
+            for k in np.flatnonzero(~fine):
+                i = todo[k]
+                tau[i], infeasible[i] = self.solve(a[k], b[k], tau_nom[i])
+                y2[i] = a[k] + b[k] @ tau[i]
+        active = np.any(tau != tau_nom, axis=-1)
+        return FilterOutput(tau, tau_nom, skipped, active, infeasible, y2)
+
+    def solve(self, a: float, b: np.ndarray, tau_nom: np.ndarray) -> tuple[np.ndarray, bool]:
+        """The filtered torque for one state, and whether the constraint was infeasible."""
+        need = self.margin - a
+        if self.tau_max is None:
+            bb = float(b @ b)
+            if bb == 0.0:
+                return tau_nom.copy(), need > 0  # y2 does not depend on tau: nothing can help
+            return closed_form(a, b, tau_nom, self.margin), False
+        best = float(np.abs(b) @ self.tau_max)  # max of b . tau over the box
+        if best < need:
+            return self.least_violation(b, tau_nom), True
+        return solve_projection_qp(b, need, tau_nom, self.tau_max, self.solver), False
+
+    def least_violation(self, b: np.ndarray, tau_nom: np.ndarray) -> np.ndarray:
+        """Fallback when no bounded torque satisfies the constraint: the torque of the bounds that
+        maximises y2 (``tau_max sign(b)``), closest to the nominal on axes y2 does not depend on."""
+        return np.where(b > 0, self.tau_max, np.where(b < 0, -self.tau_max, np.clip(tau_nom, -self.tau_max, self.tau_max)))
+
+
+def closed_form(a: float, b: np.ndarray, tau_nom: np.ndarray, margin: float = 0.0) -> np.ndarray:
+    """Projection of ``tau_nom`` onto the half-space ``a + b . tau >= margin`` (no bounds)."""
+    gap = margin - a - float(b @ tau_nom)
+    return tau_nom + max(0.0, gap) / float(b @ b) * b
+
+
+def solve_projection_qp(b: np.ndarray, need: float, tau_nom: np.ndarray, tau_max: np.ndarray, solver: str) -> np.ndarray:
+    """``argmin 1/2 |tau - tau_nom|^2`` s.t. ``b . tau >= need``, ``|tau_i| <= tau_max_i`` via qpsolvers."""
+    from qpsolvers import solve_qp
+
+    x = solve_qp(np.eye(3), -tau_nom, -b[None, :], np.array([-need]), lb=-tau_max, ub=tau_max, solver=solver)
+    if x is None:
+        raise RuntimeError(f"QP solver {solver} failed on a feasible QP: b={b.tolist()}, need={need}, tau_nom={tau_nom.tolist()}")
+    return np.asarray(x)
