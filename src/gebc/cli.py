@@ -1,4 +1,4 @@
-"""Command line: ``gebc envelope | verify | plot`` (run ``gebc --help``)."""
+"""Command line: ``gebc envelope | verify | simulate | plot`` (run ``gebc --help``)."""
 
 from __future__ import annotations
 
@@ -104,6 +104,64 @@ def verify(
         _fail(err)
         return
     raise typer.Exit(max(codes))
+
+
+@app.command()
+def simulate(
+    scenario: Path = typer.Argument(..., help="scenario TOML file"),
+    envelope: Optional[Path] = typer.Option(None, help="certified envelope (envelope.json) to sample starts from and to let the filter skip the QP; default: [filter] envelope, else out/<scenario>/envelope.json, computed if missing"),
+    monte_carlo: Optional[int] = typer.Option(None, "--monte-carlo", "-n", help="runs per controller and start set (default: [simulation] monte_carlo)"),
+    disturbance: Optional[str] = typer.Option(None, help="adversarial | random | constant | none (default: [simulation] disturbance)"),
+    filter: Optional[bool] = typer.Option(None, "--filter/--no-filter", help="only with / only without the safety filter (default: both, on the same starts)"),
+    duration: Optional[float] = typer.Option(None, help="simulated time per run (s)"),
+    dt: Optional[float] = typer.Option(None, help="integrator step (s); default automatic"),
+    seed: Optional[int] = typer.Option(None, help="random seed of the starts and disturbances"),
+    band: Optional[float] = typer.Option(None, help="outside starts have V(theta) < |Omega| <= (1 + band) V(theta) (default: [simulation] band)"),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="output directory (default: out/<scenario>/simulation)"),
+    progress: bool = typer.Option(True, help="show progress bars"),
+) -> None:
+    """Fly the closed loop from states inside each controller's certified envelope and in a band
+    just outside it, without and with the CBF-QP safety filter, and report what the envelope promised."""
+    from dataclasses import replace
+
+    from .conditions import Conditions
+    from .config import load_scenario
+    from .results import EnvelopeResult
+    from .safety_filter import CertifiedRegion
+    from .simulate import monte_carlo as run_monte_carlo
+
+    try:
+        sc = load_scenario(scenario)
+        changes = {k: v for k, v in {"monte_carlo": monte_carlo, "disturbance": disturbance, "duration": duration, "dt": dt, "seed": seed, "band": band}.items()
+                   if v is not None}
+        settings = replace(sc.simulation, **changes) if changes else sc.simulation
+        env_path = envelope or (Path(sc.filter.envelope) if sc.filter.envelope else Path("out") / scenario.stem / "envelope.json")
+        out_dir = out or Path("out") / scenario.stem / "simulation"
+        conditions = {c.name: Conditions(sc.system, c, sc.barrier) for c in sc.controllers}
+        if sc.filter.torque_max is not None:
+            for cond in conditions.values():
+                sc.filter.build(cond)  # checks the bounds before any work
+        if not env_path.exists():
+            if envelope is not None or sc.filter.envelope:
+                raise InputError("envelope", f"file {env_path} not found", "give an envelope.json written by gebc envelope")
+            typer.echo(f"no envelope at {env_path}: computing it first (gebc envelope {scenario})")
+            from .envelope import compute_envelope
+
+            result = compute_envelope(sc.system, sc.barrier, sc.controllers, sc.settings, out_dir=env_path.parent, progress=progress,
+                                      scenario={"name": sc.name, "path": str(scenario), **sc.source})
+            result.plot(env_path.parent / "envelope")
+        env = EnvelopeResult.load(env_path)
+        regions = {name: CertifiedRegion.from_envelope(env, cond) for name, cond in conditions.items()}
+        mc = run_monte_carlo(conditions, regions, settings, lambda cond, region: sc.filter.build(cond, region), tau_max=sc.filter.torque_max,
+                             filters=(False, True) if filter is None else (filter,), scenario={"name": sc.name, "path": str(scenario), **sc.source},
+                             filter_settings=sc.filter.as_dict(), envelope_path=str(env_path), progress=progress)
+        files = mc.save(out_dir) + mc.plot(out_dir, regions, sc.barrier)
+    except (GebcError, ValueError, OSError) as err:
+        _fail(err)
+        return
+    typer.echo(mc.table())
+    typer.echo(f"\nenvelope {env_path}; disturbance {settings.disturbance}; {settings.duration} s per run; seed {settings.seed}")
+    typer.echo("wrote " + ", ".join(str(f) for f in files))
 
 
 @app.command("export-smt")

@@ -16,13 +16,15 @@ from .controllers import Controller, EulerPD, GeometricPD, paper_controller
 from .envelope import BACKENDS, EnvelopeSettings
 from .errors import InputError
 from .model import AttitudeSystem, Barrier, Uncertainty
+from .safety_filter import FilterSettings
+from .simulate import InitialState, SimulationSettings
 
 
 class ConfigError(InputError):
     """A scenario file is invalid; the message starts with the file and the key."""
 
 
-_TOP = {"name", "description", "system", "barrier", "controllers", "algorithm"}
+_TOP = {"name", "description", "system", "barrier", "controllers", "algorithm", "simulation", "filter", "quadrotor"}
 _SYSTEM = {"J", "uncertainty"}
 _UNCERTAINTY = {"kind", "bounds", "radius", "vector"}
 _BARRIER = {"D", "lambda1", "lambda2", "cap_mu1"}
@@ -30,6 +32,9 @@ _CONTROLLER = {
     "euler_pd": {"name", "type", "output", "preset", "reading", "kp", "kd"},
     "geometric_pd": {"name", "type", "output", "kR", "kW", "J"},
 }
+_SIMULATION = {"duration", "dt", "disturbance", "hold", "seed", "monte_carlo", "band", "keep", "initial"}
+_INITIAL = {"theta", "theta_deg", "axis", "omega"}
+_FILTER = {"torque_max", "solver", "margin", "envelope", "skip", "fallback"}
 _ALGORITHM = {"name", "slices", "delta", "theta_max", "theta_max_deg", "v_max", "grid", "max_boxes", "box_width", "backend"}
 
 
@@ -44,6 +49,9 @@ class Scenario:
     settings: EnvelopeSettings = field(default_factory=EnvelopeSettings)
     source: dict = field(default_factory=dict)
     path: str | None = None
+    simulation: SimulationSettings = field(default_factory=SimulationSettings)
+    filter: FilterSettings = field(default_factory=FilterSettings)
+    quadrotor: dict | None = None
 
     def controller(self, name: str) -> Controller:
         for c in self.controllers:
@@ -174,6 +182,63 @@ def _settings(data: dict | None) -> EnvelopeSettings:
     return EnvelopeSettings(**kw)
 
 
+def _integer(value: Any, key: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise InputError(key, f"expected an integer, got {value!r}")
+    return value
+
+
+def _initial_state(data: Any, i: int) -> InitialState:
+    key = f"simulation.initial[{i}]"
+    t = _table(data, key, _INITIAL, {"axis", "omega"})
+    if ("theta" in t) == ("theta_deg" in t):
+        raise InputError(f"{key}.theta", "give exactly one of theta (rad) or theta_deg")
+    theta = _number(t["theta"], f"{key}.theta") if "theta" in t else math.radians(_number(t["theta_deg"], f"{key}.theta_deg"))
+    try:
+        return InitialState(theta, tuple(_numbers(t["axis"], f"{key}.axis")), tuple(_numbers(t["omega"], f"{key}.omega")))
+    except InputError as err:
+        raise InputError(err.field.replace("simulation.initial", key), err.problem, err.fix) from None
+
+
+def _simulation(data: dict | None) -> SimulationSettings:
+    t = _table(data or {}, "simulation", _SIMULATION)
+    kw: dict[str, Any] = {}
+    for k in ("duration", "dt", "hold", "band"):
+        if k in t:
+            kw[k] = _number(t[k], f"simulation.{k}")
+    for k in ("seed", "monte_carlo", "keep"):
+        if k in t:
+            kw[k] = _integer(t[k], f"simulation.{k}")
+    if "disturbance" in t:
+        kw["disturbance"] = _string(t["disturbance"], "simulation.disturbance")
+    if "initial" in t:
+        if not isinstance(t["initial"], list):
+            raise InputError("simulation.initial", "expected a list of tables ([[simulation.initial]])")
+        kw["initial"] = tuple(_initial_state(s, i) for i, s in enumerate(t["initial"]))
+    return SimulationSettings(**kw)
+
+
+def _filter(data: dict | None, path: str | None) -> FilterSettings:
+    t = _table(data or {}, "filter", _FILTER)
+    kw: dict[str, Any] = {}
+    if "torque_max" in t:
+        kw["torque_max"] = tuple(_numbers(t["torque_max"], "filter.torque_max"))
+    if "solver" in t:
+        kw["solver"] = _string(t["solver"], "filter.solver")
+    if "margin" in t:
+        kw["margin"] = _number(t["margin"], "filter.margin")
+    if "fallback" in t:
+        kw["fallback"] = _string(t["fallback"], "filter.fallback")
+    if "skip" in t:
+        if not isinstance(t["skip"], bool):
+            raise InputError("filter.skip", f"expected true or false, got {t['skip']!r}")
+        kw["skip"] = t["skip"]
+    if "envelope" in t:
+        env = Path(_string(t["envelope"], "filter.envelope"))
+        kw["envelope"] = str(env if env.is_absolute() or path is None else Path(path).parent / env)
+    return FilterSettings(**kw)
+
+
 def scenario_from_dict(data: dict, path: str | None = None) -> Scenario:
     """Validate a parsed scenario (the TOML's tables as dicts)."""
     t = _table(data, "scenario", _TOP, {"system", "barrier", "controllers"})
@@ -191,4 +256,8 @@ def scenario_from_dict(data: dict, path: str | None = None) -> Scenario:
     if len(set(names)) != len(names):
         raise InputError("controllers", f"controller names must be unique, got {names}", "set name = '...' on each")
     name = _string(t.get("name", Path(path).stem if path else "scenario"), "name")
-    return Scenario(name, system, barrier, controllers, _settings(t.get("algorithm")), data, path)
+    quad = t.get("quadrotor")
+    if quad is not None and not isinstance(quad, dict):
+        raise InputError("quadrotor", "expected a table ([quadrotor])")
+    return Scenario(name, system, barrier, controllers, _settings(t.get("algorithm")), data, path,
+                    _simulation(t.get("simulation")), _filter(t.get("filter"), path), quad)

@@ -57,3 +57,95 @@ def plot_envelopes(result: Any, *, path: str | os.PathLike | None = None, ax: An
         if own:
             plt.close(ax.figure)
     return ax
+
+
+def _savefig(fig: Any, stem: Path) -> list[Path]:
+    import matplotlib.pyplot as plt
+
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    paths = [stem.with_suffix(".png"), stem.with_suffix(".svg")]
+    fig.savefig(paths[0], dpi=140)
+    fig.savefig(paths[1])
+    plt.close(fig)
+    return paths
+
+
+def plot_phase_portraits(mc: Any, regions: dict, barrier: Any, stem: str | os.PathLike) -> list[Path]:
+    """Trajectories in the (theta, |Omega|) plane over each controller's certified region, one
+    panel per controller and filter setting; filter interventions marked, infeasible steps in red."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(regions)
+    settings = sorted({b.filtered for b in mc.batches})
+    fig, axes = plt.subplots(len(names), len(settings), figsize=(6.2 * len(settings), 4.2 * len(names)), squeeze=False)
+    for i, name in enumerate(names):
+        region = regions[name]
+        edges = np.degrees(region.theta_edges)
+        x, y = np.repeat(edges, 2)[1:-1], np.repeat(region.values, 2)
+        t = np.linspace(region.theta_edges[-1] / 400, barrier.theta_safe, 400)
+        for j, filtered in enumerate(settings):
+            ax = axes[i][j]
+            ax.fill_between(x, 0, y, color="tab:blue", alpha=0.15, linewidth=0, label="certified envelope")
+            ax.plot(x, y, color="tab:blue", linewidth=1.5)
+            ax.plot(np.degrees(t), barrier.cap(t), "r:", linewidth=1.4, label="forward-invariance cap")
+            ax.axvline(math.degrees(barrier.theta_safe), color="k", linewidth=1, linestyle="--", label="safe-set edge")
+            top = 1.6 * max(float(region.values.max()), 1e-6)
+            for b in mc.batches:
+                if b.controller != name or b.filtered != filtered:
+                    continue
+                tr = b.trajectories
+                color = {"inside": "tab:green", "band": "tab:orange"}.get(b.starts, "tab:purple")
+                for r in range(len(tr.theta)):
+                    ax.plot(np.degrees(tr.theta[r]), np.linalg.norm(tr.omega[r], axis=-1), color=color, linewidth=0.8, alpha=0.8,
+                            label=f"from {b.starts}" if r == 0 else None)
+                    ax.plot(np.degrees(tr.theta[r, 0]), np.linalg.norm(tr.omega[r, 0]), "o", color=color, markersize=3)
+                    top = max(top, 1.05 * float(np.nanmax(np.linalg.norm(tr.omega[r], axis=-1))))
+                    for mask, style, lab in ((tr.active[r] & ~tr.infeasible[r], dict(marker=".", color="k", markersize=2), "filter acted"),
+                                             (tr.infeasible[r], dict(marker="x", color="red", markersize=4), "QP infeasible")):
+                        if np.any(mask):
+                            ax.plot(np.degrees(tr.theta[r][mask]), np.linalg.norm(tr.omega[r][mask], axis=-1), linestyle="none", **style,
+                                    label=lab if r == 0 else None)
+            ax.set_xlim(0, math.degrees(barrier.theta_safe) * 1.08)
+            ax.set_ylim(0, top)
+            ax.set_xlabel("attitude error theta (deg)")
+            ax.set_ylabel("|Omega| (rad/s)")
+            ax.set_title(f"{name}, filter {'on' if filtered else 'off'} ({mc.batches[0].disturbance} disturbance)")
+            ax.grid(True, alpha=0.3)
+            handles, labels = ax.get_legend_handles_labels()
+            seen = dict(zip(labels, handles))
+            ax.legend(seen.values(), seen.keys(), fontsize=7, loc="upper right")
+    fig.tight_layout()
+    return _savefig(fig, Path(stem))
+
+
+def plot_time_series(mc: Any, stem: str | os.PathLike) -> list[Path]:
+    """theta, |Omega|, B and |tau - tau_nom| against time for the kept runs of every batch with
+    the filter on (off when no batch has it)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    chosen = [b for b in mc.batches if b.filtered] or mc.batches
+    fig, axes = plt.subplots(4, 1, figsize=(8, 9), sharex=True)
+    for k, b in enumerate(chosen):
+        tr = b.trajectories
+        color = COLORS[k % len(COLORS)]
+        for r in range(len(tr.theta)):
+            lab = f"{b.controller} from {b.starts}" if r == 0 else None
+            axes[0].plot(tr.t, np.degrees(tr.theta[r]), color=color, linewidth=0.8, label=lab)
+            axes[1].plot(tr.t, np.linalg.norm(tr.omega[r], axis=-1), color=color, linewidth=0.8)
+            axes[2].plot(tr.t, tr.B[r], color=color, linewidth=0.8)
+            axes[3].plot(tr.t[:-1], tr.correction[r, :-1], color=color, linewidth=0.8)
+    axes[2].axhline(0, color="k", linewidth=1, linestyle="--")
+    for ax, label in zip(axes, ("theta (deg)", "|Omega| (rad/s)", "barrier B", "|tau - tau_nom| (N m)")):
+        ax.set_ylabel(label)
+        ax.grid(True, alpha=0.3)
+    axes[-1].set_xlabel("time (s)")
+    axes[0].legend(fontsize=7, ncol=2)
+    axes[0].set_title(f"Closed loop with the safety filter ({chosen[0].disturbance} disturbance)")
+    fig.tight_layout()
+    return _savefig(fig, Path(stem))

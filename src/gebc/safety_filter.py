@@ -41,6 +41,9 @@ from .conditions import Conditions, STATE_SYMBOLS
 from .errors import InputError
 from .model import finite_vector
 
+#: What an infeasible step applies: the nominal torque clipped to the bounds, or the bounded
+#: torque that maximises y2 (see the module docstring for why "nominal" is the default).
+FALLBACKS: tuple[str, ...] = ("nominal", "least-violation")
 QP_SOLVERS: tuple[str, ...] = ("daqp", "quadprog", "proxqp", "osqp", "clarabel")
 DEFAULT_SOLVER = "daqp"
 
@@ -191,6 +194,7 @@ class AttitudeFilter:
     region: CertifiedRegion | None = None
     margin: float = 1e-9
     skip_refused: str | None = None
+    fallback: str = "nominal"
     constraint: AttitudeConstraint = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -200,6 +204,8 @@ class AttitudeFilter:
                 raise InputError("filter.torque_max", f"bounds must be > 0 N m, got {self.tau_max.tolist()}")
         if self.solver not in QP_SOLVERS:
             raise InputError("filter.solver", f"unknown QP solver {self.solver!r}", f"choose one of {list(QP_SOLVERS)}")
+        if self.fallback not in FALLBACKS:
+            raise InputError("filter.fallback", f"unknown fallback {self.fallback!r}", f"choose one of {list(FALLBACKS)}")
         self.constraint = AttitudeConstraint(self.conditions)
 
     @property
@@ -236,12 +242,15 @@ class AttitudeFilter:
         need = self.margin - a
         if self.tau_max is None:
             bb = float(b @ b)
-            if bb == 0.0:
-                return tau_nom.copy(), need > 0  # y2 does not depend on tau: nothing can help
-            return closed_form(a, b, tau_nom, self.margin), False
+            tau = closed_form(a, b, tau_nom, self.margin) if bb > 0.0 else tau_nom
+            if not np.all(np.isfinite(tau)):
+                return tau_nom.copy(), True  # |b| ~ 0 (theta ~ 0): y2 barely depends on tau
+            return tau, bb == 0.0 and need > 0
         best = float(np.abs(b) @ self.tau_max)  # max of b . tau over the box
         if best < need:
-            return self.least_violation(b, tau_nom), True
+            if self.fallback == "least-violation":
+                return self.least_violation(b, tau_nom), True
+            return np.clip(tau_nom, -self.tau_max, self.tau_max), True
         return solve_projection_qp(b, need, tau_nom, self.tau_max, self.solver), False
 
     def least_violation(self, b: np.ndarray, tau_nom: np.ndarray) -> np.ndarray:
@@ -264,3 +273,63 @@ def solve_projection_qp(b: np.ndarray, need: float, tau_nom: np.ndarray, tau_max
     if x is None:
         raise RuntimeError(f"QP solver {solver} failed on a feasible QP: b={b.tolist()}, need={need}, tau_nom={tau_nom.tolist()}")
     return np.asarray(x)
+
+
+@dataclass(frozen=True)
+class FilterSettings:
+    """The ``[filter]`` table: torque bounds (N m, per axis, or None), QP solver, constraint
+    margin, the envelope file whose certified region lets the filter skip the QP (``skip``)."""
+
+    torque_max: tuple[float, float, float] | None = None
+    solver: str = DEFAULT_SOLVER
+    margin: float = 1e-9
+    envelope: str | None = None
+    skip: bool = True
+    fallback: str = "nominal"
+
+    def __post_init__(self) -> None:
+        if self.torque_max is not None:
+            tm = finite_vector(self.torque_max, "filter.torque_max")
+            if any(v <= 0 for v in tm):
+                raise InputError("filter.torque_max", f"bounds must be > 0 N m, got {list(tm)}")
+            object.__setattr__(self, "torque_max", tm)
+        if self.solver not in QP_SOLVERS:
+            raise InputError("filter.solver", f"unknown QP solver {self.solver!r}", f"choose one of {list(QP_SOLVERS)}")
+        if self.fallback not in FALLBACKS:
+            raise InputError("filter.fallback", f"unknown fallback {self.fallback!r}", f"choose one of {list(FALLBACKS)}")
+        if not (np.isfinite(self.margin) and self.margin >= 0):
+            raise InputError("filter.margin", f"must be a finite number >= 0, got {self.margin}")
+
+    def as_dict(self) -> dict:
+        return {"torque_max": None if self.torque_max is None else list(self.torque_max), "solver": self.solver,
+                "margin": self.margin, "envelope": self.envelope, "skip": self.skip, "fallback": self.fallback}
+
+    def build(self, conditions: Conditions, region: CertifiedRegion | None = None, skip_refused: str | None = None) -> AttitudeFilter:
+        """The filter of one controller (after :func:`check_authority` on its bounds)."""
+        if self.torque_max is not None:
+            check_authority(conditions, np.asarray(self.torque_max))
+        return AttitudeFilter(conditions, tau_max=None if self.torque_max is None else np.asarray(self.torque_max), solver=self.solver,
+                              region=region if self.skip else None, margin=self.margin, skip_refused=skip_refused, fallback=self.fallback)
+
+
+def check_authority(conditions: Conditions, tau_max: np.ndarray, samples: int = 4000) -> None:
+    """Raise if the bounds cannot hold the vehicle at rest on the safe-set boundary against the
+    worst disturbance (the QP would be infeasible there for any state nearby).
+
+    At rest on ``theta = theta_safe``: ``y2 = a + b . tau`` with ``max_tau b.tau = |b| . tau_max``;
+    checked on a Fibonacci lattice of rotation axes.
+    """
+    k = np.arange(samples) + 0.5
+    z = 1 - 2 * k / samples
+    phi = np.pi * (1 + 5**0.5) * k
+    xi = np.stack([np.sqrt(1 - z * z) * np.cos(phi), np.sqrt(1 - z * z) * np.sin(phi), z], -1)
+    theta = conditions.barrier.theta_safe
+    a, b = AttitudeConstraint(conditions)(so3.exp(np.full(samples, theta), xi), np.zeros((samples, 3)))
+    slack = a + np.abs(b) @ tau_max
+    worst = int(np.argmin(slack))
+    if slack[worst] < 0:
+        need = float(np.max(-a / np.maximum(np.abs(b) @ (tau_max / np.max(tau_max)), 1e-300)))
+        raise InputError("filter.torque_max", f"torque bounds {tau_max.tolist()} N m cannot hold controller "
+                         f"{conditions.controller.name!r} at rest on the safe-set boundary against the worst disturbance "
+                         f"(axis {np.round(xi[worst], 3).tolist()}: y2 <= {slack[worst]:.3g} for every bounded torque), so the QP is infeasible there",
+                         f"scale torque_max up to at least {need:.3g} N m on its largest axis, or reduce the uncertainty")

@@ -1,0 +1,427 @@
+"""Closed-loop simulation of the attitude loop, with and without the safety filter, and the
+Monte Carlo study of what a certified envelope promises.
+
+A run integrates N vehicles at once (:mod:`gebc.dynamics`), evaluates the nominal law and the
+filter at every integrator stage, and keeps per-run summaries (minimum of B, first exit from
+the certified envelope, filter interventions, infeasible steps, worst nominal y2) plus the
+full time series of the first few runs for plots. Nothing here assumes forward invariance:
+the envelope's promise is measured, not taken from Theorem 1.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from . import so3
+from .conditions import Conditions
+from .dynamics import DISTURBANCE_KINDS, Disturbance, RigidBody, rkmk4_step, step_count
+from .errors import InputError
+from .model import finite_number, finite_vector
+from .safety_filter import AttitudeConstraint, AttitudeFilter, CertifiedRegion
+
+#: Where Monte Carlo starts are drawn: under the certified staircase, or in a band above it.
+START_SETS: tuple[str, ...] = ("inside", "band")
+
+
+@dataclass(frozen=True)
+class InitialState:
+    """``R = exp(theta hat(axis))`` and body rate ``omega`` (rad/s)."""
+
+    theta: float
+    axis: tuple[float, float, float]
+    omega: tuple[float, float, float]
+
+    def __post_init__(self) -> None:
+        th = finite_number(self.theta, "simulation.initial.theta")
+        if not 0 <= th < math.pi:
+            raise InputError("simulation.initial.theta", f"must lie in [0, pi), got {th}", "give theta in radians (or theta_deg)")
+        axis = np.asarray(finite_vector(self.axis, "simulation.initial.axis"))
+        if np.linalg.norm(axis) == 0:
+            raise InputError("simulation.initial.axis", "must be a nonzero vector")
+        object.__setattr__(self, "theta", th)
+        object.__setattr__(self, "axis", tuple(float(x) for x in axis / np.linalg.norm(axis)))
+        object.__setattr__(self, "omega", finite_vector(self.omega, "simulation.initial.omega"))
+
+
+@dataclass(frozen=True)
+class SimulationSettings:
+    """Closed-loop simulation settings (the ``[simulation]`` table of a scenario).
+
+    ``dt = None`` picks ``min(1 ms, 1 / fastest closed-loop rate)`` so RK4 stays accurate for
+    stiff gains (the paper's printed reading has rate modes near 2800 1/s).
+    """
+
+    duration: float = 2.0
+    dt: float | None = None
+    disturbance: str = "adversarial"
+    hold: float = 0.05
+    seed: int = 0
+    monte_carlo: int = 200
+    band: float = 0.5
+    keep: int = 6
+    initial: tuple[InitialState, ...] = ()
+
+    def __post_init__(self) -> None:
+        finite_number(self.duration, "simulation.duration", positive=True)
+        if self.dt is not None:
+            finite_number(self.dt, "simulation.dt", positive=True)
+            step_count(self.duration, self.dt)
+        if self.disturbance not in DISTURBANCE_KINDS:
+            raise InputError("simulation.disturbance", f"unknown disturbance {self.disturbance!r}", f"choose one of {list(DISTURBANCE_KINDS)}")
+        finite_number(self.hold, "simulation.hold", positive=True)
+        for key in ("monte_carlo", "keep", "seed"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, int) or v < (1 if key == "monte_carlo" else 0):
+                raise InputError(f"simulation.{key}", f"expected an integer >= {1 if key == 'monte_carlo' else 0}, got {v!r}")
+        if finite_number(self.band, "simulation.band", positive=True) > 10:
+            raise InputError("simulation.band", f"must be a relative width in (0, 10], got {self.band}")
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def fastest_rate(conditions: Conditions) -> float:
+    """Largest |eigenvalue| (1/s) of the nominal closed loop's linearisation at rest (numerical)."""
+    body = RigidBody(conditions.system)
+    ctrl = conditions.controller
+    h = 1e-6
+
+    def accel(x: np.ndarray) -> np.ndarray:
+        R = so3.exp_vector(x[:3])[None]
+        W = x[3:][None]
+        tau = body.torque(ctrl(R, W), ctrl.output)
+        return np.concatenate([x[3:], body.angular_acceleration(W, tau, np.zeros((1, 3)))[0]])
+
+    A = np.column_stack([(accel(h * e) - accel(-h * e)) / (2 * h) for e in np.eye(6)])
+    return float(np.max(np.abs(np.linalg.eigvals(A))))
+
+
+def step_size(conditions: Conditions, settings: SimulationSettings) -> float:
+    """The integrator step: the given one (checked against the loop's fastest mode) or automatic."""
+    rate = fastest_rate(conditions)
+    if settings.dt is None:
+        return min(1e-3, 1.0 / max(rate, 1e-9))
+    if settings.dt * rate > 2.0:
+        raise InputError("simulation.dt", f"dt = {settings.dt} is too large for controller {conditions.controller.name!r}: "
+                         f"its fastest closed-loop mode is {rate:.4g} 1/s and RK4 needs dt * rate <= 2",
+                         f"use dt <= {2.0 / rate:.3g} or leave dt out (automatic)")
+    return settings.dt
+
+
+# --- initial states ---------------------------------------------------------------------------
+
+def _unit(rng: np.random.Generator, n: int) -> np.ndarray:
+    v = rng.normal(size=(n, 3))
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def sample_starts(region: CertifiedRegion, n: int, rng: np.random.Generator, where: str = "inside", band: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` initial (R, Omega): uniform in area under the certified staircase (``inside``), or
+    in the band ``V(theta) < |Omega| <= (1 + band) V(theta)`` just above it (``band``); random
+    rotation axis and rate direction."""
+    if where not in START_SETS:
+        raise InputError("simulation.starts", f"unknown start set {where!r}", f"choose one of {list(START_SETS)}")
+    widths = np.diff(region.theta_edges)
+    weights = widths * region.values
+    if weights.sum() <= 0:
+        raise InputError("filter.envelope", f"the certified envelope of {region.controller!r} is empty", "nothing to sample from")
+    k = rng.choice(len(widths), size=n, p=weights / weights.sum())
+    theta = region.theta_edges[k] + widths[k] * rng.uniform(size=n)
+    V = region.values[k]
+    lo, hi = (np.zeros(n), V) if where == "inside" else (V, (1.0 + band) * V)
+    speed = lo + (hi - lo) * rng.uniform(size=n)
+    if where == "band":
+        speed = np.maximum(speed, np.nextafter(V, np.inf))  # strictly outside the certified region
+    return so3.exp(theta, _unit(rng, n)), speed[:, None] * _unit(rng, n)
+
+
+def explicit_starts(states: Sequence[InitialState]) -> tuple[np.ndarray, np.ndarray]:
+    R = np.stack([so3.exp(s.theta, np.asarray(s.axis)) for s in states])
+    return R, np.array([s.omega for s in states], dtype=float)
+
+
+# --- the closed loop --------------------------------------------------------------------------
+
+@dataclass
+class RunSummary:
+    """Per-run outcomes of a batch (arrays of length N)."""
+
+    min_B: np.ndarray
+    min_y2_nominal: np.ndarray      # worst-case y2 of the nominal law along the run
+    left_envelope: np.ndarray       # ever outside the certified region
+    exit_time: np.ndarray           # first time outside (NaN: never)
+    exit_theta: np.ndarray
+    exit_omega: np.ndarray
+    exit_outward: np.ndarray        # theta' = xi . Omega > 0 at the first exit
+    active_steps: np.ndarray
+    skipped_steps: np.ndarray
+    infeasible_steps: np.ndarray
+    solver_violations: np.ndarray
+    max_correction: np.ndarray      # max |tau - tau_nom| (N m)
+    start_theta: np.ndarray
+    start_omega: np.ndarray
+    diverged: np.ndarray            # the state left the floats (or |Omega| > 1e4 rad/s): run frozen there
+
+
+@dataclass
+class Trajectories:
+    """Full time series of the kept runs: ``t`` (T,), per-run arrays (K, T[, 3])."""
+
+    t: np.ndarray
+    theta: np.ndarray
+    omega: np.ndarray              # body rate (K, T, 3)
+    B: np.ndarray
+    correction: np.ndarray         # |tau - tau_nom|
+    active: np.ndarray
+    infeasible: np.ndarray
+    inside: np.ndarray             # inside the certified region
+
+
+@dataclass
+class SimulationResult:
+    """One batch: controller, start set, filter on/off; summaries and kept trajectories."""
+
+    controller: str
+    starts: str
+    filtered: bool
+    disturbance: str
+    dt: float
+    steps: int
+    seconds: float
+    summary: RunSummary
+    trajectories: Trajectories
+    skip_note: str | None = None
+
+    @property
+    def runs(self) -> int:
+        return len(self.summary.min_B)
+
+    def report(self) -> dict[str, Any]:
+        """The figures of the batch: shares of runs, step counts, the worst state found."""
+        s, n = self.summary, self.runs
+        worst = int(np.argmin(s.min_B))
+        left = s.left_envelope
+        return {
+            "controller": self.controller, "starts": self.starts, "filter": self.filtered, "disturbance": self.disturbance,
+            "runs": n, "dt": self.dt, "steps": self.steps, "seconds": round(self.seconds, 3),
+            "stayed_safe": float(np.mean(s.min_B >= 0)),
+            "left_envelope": float(np.mean(left)),
+            "left_moving_outward": float(np.mean(left & s.exit_outward)),
+            "min_B": float(s.min_B.min()),
+            "min_y2_nominal": float(np.min(s.min_y2_nominal)),
+            "intervention_share": float(s.active_steps.sum() / (n * self.steps)),
+            "skipped_share": float(s.skipped_steps.sum() / (n * self.steps)),
+            "infeasible_steps": int(s.infeasible_steps.sum()),
+            "diverged": int(s.diverged.sum()),
+            "runs_with_infeasible": int(np.sum(s.infeasible_steps > 0)),
+            "solver_violations": int(s.solver_violations.sum()),
+            "max_correction": float(s.max_correction.max()),
+            "worst_run": {"start_theta_deg": math.degrees(float(s.start_theta[worst])), "start_omega": float(s.start_omega[worst]),
+                          "min_B": float(s.min_B[worst])},
+            "skip_note": self.skip_note,
+        }
+
+
+class ClosedLoop:
+    """Nominal controller (+ optional filter) + rigid body + disturbance, for a batch of runs."""
+
+    def __init__(self, conditions: Conditions, disturbance: Disturbance, filter: AttitudeFilter | None = None,
+                 tau_max: np.ndarray | None = None):
+        self.conditions, self.disturbance, self.filter = conditions, disturbance, filter
+        self.tau_max = filter.tau_max if filter is not None else tau_max
+        self.body = RigidBody(conditions.system)
+        self.constraint = filter.constraint if filter is not None else AttitudeConstraint(conditions)
+        self.capture = False
+        self.last: Any = None
+
+    def torque(self, R: np.ndarray, W: np.ndarray):
+        ctrl = self.conditions.controller
+        tau_nom = self.body.torque(ctrl(R, W), ctrl.output)
+        if self.filter is None:  # the actuators saturate with or without a filter
+            return (tau_nom if self.tau_max is None else np.clip(tau_nom, -self.tau_max, self.tau_max)), None
+        out = self.filter(R, W, tau_nom)
+        return out.tau, out
+
+    def field(self, t: float, R: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        W = y
+        tau, out = self.torque(R, W)
+        g = self.constraint.gradient(R, W) if self.disturbance.kind == "adversarial" else None
+        d = self.disturbance(t, g)
+        if self.capture:
+            self.last, self.capture = (tau, out), False
+        return W, self.body.angular_acceleration(W, tau, d)
+
+
+def simulate_batch(conditions: Conditions, R0: np.ndarray, W0: np.ndarray, settings: SimulationSettings, *,
+                   filter: AttitudeFilter | None = None, region: CertifiedRegion | None = None, starts: str = "given",
+                   seed_offset: int = 0, tau_max: np.ndarray | None = None) -> SimulationResult:
+    """Integrate the runs (R0[i], W0[i]) for ``settings.duration`` and summarise them.
+
+    Without a filter the nominal torque is clipped to ``tau_max`` (the actuators' limits), so a
+    filtered and an unfiltered batch fly the same vehicle."""
+    import time
+
+    dt = step_size(conditions, settings)
+    steps = step_count(settings.duration, dt)
+    n = len(W0)
+    loop = ClosedLoop(conditions, Disturbance(settings.disturbance, conditions.system.uncertainty, n, seed=settings.seed + seed_offset,
+                                              hold=settings.hold), filter, tau_max)
+    D = conditions.barrier.D
+    keep = min(settings.keep, n)
+    T = steps + 1
+    tr = Trajectories(np.arange(T) * dt, np.zeros((keep, T)), np.zeros((keep, T, 3)), np.zeros((keep, T)), np.zeros((keep, T)),
+                      np.zeros((keep, T), bool), np.zeros((keep, T), bool), np.zeros((keep, T), bool))
+    theta0, _ = so3.log(R0)
+    nan = np.full(n, np.nan)
+    sm = RunSummary(np.full(n, np.inf), np.full(n, np.inf), np.zeros(n, bool), nan.copy(), nan.copy(), nan.copy(), np.zeros(n, bool),
+                    np.zeros(n, int), np.zeros(n, int), np.zeros(n, int), np.zeros(n, int), np.zeros(n), theta0, np.linalg.norm(W0, axis=1),
+                    np.zeros(n, bool))
+    R, W = np.array(R0, dtype=float), np.array(W0, dtype=float)
+    start = time.perf_counter()
+    for k in range(T):
+        theta, xi = so3.log(R)
+        speed = np.linalg.norm(W, axis=1)
+        B = D - (1.0 - np.cos(theta))
+        inside = region.contains(theta, speed) if region is not None else np.ones(n, bool)
+        ctrl = conditions.controller
+        tau_nom = loop.body.torque(ctrl(R, W), ctrl.output)
+        a, b = loop.constraint(R, W)
+        np.minimum(sm.min_y2_nominal, a + np.einsum("ij,ij->i", b, tau_nom), out=sm.min_y2_nominal)
+        np.minimum(sm.min_B, B, out=sm.min_B)
+        exits = ~inside & ~sm.left_envelope
+        if np.any(exits):
+            sm.left_envelope |= exits
+            sm.exit_time[exits], sm.exit_theta[exits], sm.exit_omega[exits] = k * dt, theta[exits], speed[exits]
+            sm.exit_outward[exits] = np.einsum("ij,ij->i", xi[exits], W[exits]) > 0
+        tr.theta[:, k], tr.omega[:, k], tr.B[:, k], tr.inside[:, k] = theta[:keep], W[:keep], B[:keep], inside[:keep]
+        if k == steps:
+            break
+        loop.capture = True
+        with np.errstate(all="ignore"):
+            R_next, W_next = rkmk4_step(loop.field, k * dt, R, W, dt)
+        bad = sm.diverged | ~np.all(np.isfinite(W_next), axis=1) | ~np.all(np.isfinite(R_next), axis=(1, 2)) | (np.abs(W_next).max(axis=1) > 1e4)
+        sm.diverged |= bad
+        R, W = np.where(bad[:, None, None], R, R_next), np.where(bad[:, None], W, W_next)
+        _, out = loop.last
+        if out is not None:
+            sm.active_steps += out.active
+            sm.skipped_steps += out.skipped
+            sm.infeasible_steps += out.infeasible
+            sm.solver_violations += out.solver_violation
+            np.fmax(sm.max_correction, np.where(bad, 0.0, out.correction), out=sm.max_correction)
+            tr.correction[:, k], tr.active[:, k], tr.infeasible[:, k] = out.correction[:keep], out.active[:keep], out.infeasible[:keep]
+    seconds = time.perf_counter() - start
+    note = None
+    if filter is not None and filter.region is not None:
+        note = filter.skip_refused or "attitude constraint skipped inside the certified envelope"
+    return SimulationResult(conditions.controller.name, starts, filter is not None, settings.disturbance, dt, steps, seconds, sm, tr, note)
+
+
+# --- Monte Carlo: what the envelope promises ---------------------------------------------------
+
+@dataclass
+class MonteCarloResult:
+    """Every batch of a study (controller x start set x filter on/off) and its provenance."""
+
+    scenario: dict
+    settings: dict
+    filter_settings: dict
+    envelope_path: str | None
+    batches: list[SimulationResult] = field(default_factory=list)
+
+    def reports(self) -> list[dict]:
+        return [b.report() for b in self.batches]
+
+    def table(self) -> str:
+        """One line per batch: the shares and counts the README quotes."""
+        head = (f"{'controller':>10} {'starts':>7} {'filter':>6} {'runs':>5} {'safe':>7} {'left env':>8} {'outward':>8} "
+                f"{'min B':>9} {'min y2':>9} {'interv.':>8} {'skipped':>8} {'infeas.':>7} {'max|du|':>8} {'div.':>4}")
+        lines = [head, "-" * len(head)]
+        for r in self.reports():
+            lines.append(f"{r['controller']:>10} {r['starts']:>7} {'on' if r['filter'] else 'off':>6} {r['runs']:>5} "
+                         f"{r['stayed_safe']:>7.1%} {r['left_envelope']:>8.1%} {r['left_moving_outward']:>8.1%} {r['min_B']:>9.4f} "
+                         f"{r['min_y2_nominal']:>9.3f} {r['intervention_share']:>8.2%} {r['skipped_share']:>8.1%} "
+                         f"{r['infeasible_steps']:>7d} {r['max_correction']:>8.4g} {r['diverged']:>4d}")
+        lines.append("safe: min B >= 0 over the run; left env / outward: ever outside the certified (theta, |Omega|) region, "
+                     "and doing so with theta increasing; min y2: worst-case y2 of the NOMINAL law along the runs; "
+                     "interv./skipped: share of steps the filter changed / skipped; infeas.: steps with no bounded torque "
+                     "satisfying the constraint; max|du|: largest |tau - tau_nom| (N m); div.: runs whose state blew up "
+                     "(an unbounded filter asking for unbounded torque near theta = 0), frozen there")
+        return "\n".join(lines)
+
+    def save(self, directory: str | Path) -> list[Path]:
+        """``summary.json``, ``summary.txt`` and ``trajectories.npz`` (+ ``trajectories.json``
+        header of provenance) in ``directory``."""
+        from .results import atomic_write, provenance
+
+        d = Path(directory)
+        d.mkdir(parents=True, exist_ok=True)
+        header = {"format": "gebc-simulation/1", "provenance": provenance(), "scenario": self.scenario, "settings": self.settings,
+                  "filter": self.filter_settings, "envelope": self.envelope_path, "batches": self.reports()}
+        atomic_write(d / "summary.json", json.dumps(header, indent=1, default=_jsonable))
+        atomic_write(d / "summary.txt", self.table() + "\n")
+        arrays: dict[str, np.ndarray] = {}
+        for i, b in enumerate(self.batches):
+            for name, value in asdict(b.trajectories).items():
+                arrays[f"batch{i}_{name}"] = value
+            for name, value in asdict(b.summary).items():
+                arrays[f"batch{i}_summary_{name}"] = value
+        np.savez_compressed(d / "trajectories.npz", **arrays)
+        atomic_write(d / "trajectories.json", json.dumps({**header, "arrays": "batch<i>_<name> in trajectories.npz, batch i as listed"},
+                                                           indent=1, default=_jsonable))
+        return [d / "summary.json", d / "summary.txt", d / "trajectories.npz", d / "trajectories.json"]
+
+    def plot(self, directory: str | Path, regions: dict[str, CertifiedRegion], barrier: Any) -> list[Path]:
+        from .plot import plot_phase_portraits, plot_time_series
+
+        d = Path(directory)
+        return plot_phase_portraits(self, regions, barrier, d / "phase") + plot_time_series(self, d / "timeseries")
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (InitialState,)):
+        return asdict(value)
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def monte_carlo(conditions_by_controller: dict[str, Conditions], regions: dict[str, CertifiedRegion], settings: SimulationSettings,
+                make_filter: Any, *, tau_max: Sequence[float] | None = None, filters: Sequence[bool] = (False, True), starts: Sequence[str] = START_SETS,
+                scenario: dict | None = None, filter_settings: dict | None = None, envelope_path: str | None = None,
+                progress: bool = True) -> MonteCarloResult:
+    """For every controller: sample ``settings.monte_carlo`` starts in each start set (the same
+    starts with and without the filter), simulate, and collect the batches.
+
+    ``make_filter(conditions, region)`` builds the controller's :class:`AttitudeFilter`;
+    ``tau_max`` clips the unfiltered torque to the same actuator limits.
+    Explicit ``settings.initial`` states, when given, are simulated as one more batch.
+    """
+    from tqdm import tqdm
+
+    result = MonteCarloResult(scenario or {}, settings.as_dict(), filter_settings or {}, envelope_path)
+    plan = [(name, where, f) for name in conditions_by_controller for where in (list(starts) + (["given"] if settings.initial else []))
+            for f in filters]
+    bar = tqdm(plan, desc="simulate", unit="batch", disable=not progress)
+    rng_by_controller = {name: np.random.default_rng([settings.seed, k]) for k, name in enumerate(conditions_by_controller)}
+    draws: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
+    for k, (name, where, filtered) in enumerate(bar):
+        bar.set_postfix_str(f"{name} {where} filter {'on' if filtered else 'off'}")
+        cond, region = conditions_by_controller[name], regions[name]
+        if (name, where) not in draws:
+            draws[name, where] = (explicit_starts(settings.initial) if where == "given"
+                                  else sample_starts(region, settings.monte_carlo, rng_by_controller[name], where, settings.band))
+        R0, W0 = draws[name, where]
+        flt = make_filter(cond, region) if filtered else None
+        result.batches.append(simulate_batch(cond, R0, W0, settings, filter=flt, region=region, starts=where,
+                                             seed_offset=1000 * START_SETS.index(where) if where in START_SETS else 5000,
+                                             tau_max=None if tau_max is None else np.asarray(tau_max, dtype=float)))
+    return result
