@@ -167,6 +167,7 @@ class RunSummary:
     start_theta: np.ndarray
     start_omega: np.ndarray
     diverged: np.ndarray            # the state left the floats (or |Omega| > 1e4 rad/s): run frozen there
+    start_y1: np.ndarray            # y1 = Bdot + mu1 B at the start: the exponential CBF's guarantee needs y1(0) >= 0
 
 
 @dataclass
@@ -211,6 +212,8 @@ class SimulationResult:
             "controller": self.controller, "starts": self.starts, "filter": self.filtered, "disturbance": self.disturbance,
             "runs": n, "dt": self.dt, "steps": self.steps, "seconds": round(self.seconds, 3),
             "stayed_safe": float(np.mean(s.min_B >= 0)),
+            "runs_y1_nonnegative": int(np.sum(s.start_y1 >= 0)),
+            "stayed_safe_y1_nonnegative": float(np.mean(s.min_B[s.start_y1 >= 0] >= 0)) if np.any(s.start_y1 >= 0) else None,
             "left_envelope": float(np.mean(left)),
             "left_moving_outward": float(np.mean(left & s.exit_outward)),
             "min_B": float(s.min_B.min()),
@@ -281,7 +284,7 @@ def simulate_batch(conditions: Conditions, R0: np.ndarray, W0: np.ndarray, setti
     nan = np.full(n, np.nan)
     sm = RunSummary(np.full(n, np.inf), np.full(n, np.inf), np.zeros(n, bool), nan.copy(), nan.copy(), nan.copy(), np.zeros(n, bool),
                     np.zeros(n, int), np.zeros(n, int), np.zeros(n, int), np.zeros(n, int), np.zeros(n), theta0, np.linalg.norm(W0, axis=1),
-                    np.zeros(n, bool))
+                    np.zeros(n, bool), np.full(n, np.nan))
     R, W = np.array(R0, dtype=float), np.array(W0, dtype=float)
     start = time.perf_counter()
     for k in range(T):
@@ -294,6 +297,8 @@ def simulate_batch(conditions: Conditions, R0: np.ndarray, W0: np.ndarray, setti
         a, b = loop.constraint(R, W)
         np.minimum(sm.min_y2_nominal, a + np.einsum("ij,ij->i", b, tau_nom), out=sm.min_y2_nominal)
         np.minimum(sm.min_B, B, out=sm.min_B)
+        if k == 0:
+            sm.start_y1[:] = -np.sin(theta) * np.einsum("ij,ij->i", xi, W) + conditions.barrier.mu1 * B
         exits = ~inside & ~sm.left_envelope
         if np.any(exits):
             sm.left_envelope |= exits
@@ -340,15 +345,16 @@ class MonteCarloResult:
 
     def table(self) -> str:
         """One line per batch: the shares and counts the README quotes."""
-        head = (f"{'controller':>10} {'starts':>7} {'filter':>6} {'runs':>5} {'safe':>7} {'left env':>8} {'outward':>8} "
+        head = (f"{'controller':>10} {'starts':>7} {'filter':>6} {'runs':>5} {'safe':>7} {'safe|y1':>7} {'left env':>8} {'outward':>8} "
                 f"{'min B':>9} {'min y2':>9} {'interv.':>8} {'skipped':>8} {'infeas.':>7} {'max|du|':>8} {'div.':>4}")
         lines = [head, "-" * len(head)]
         for r in self.reports():
             lines.append(f"{r['controller']:>10} {r['starts']:>7} {'on' if r['filter'] else 'off':>6} {r['runs']:>5} "
-                         f"{r['stayed_safe']:>7.1%} {r['left_envelope']:>8.1%} {r['left_moving_outward']:>8.1%} {r['min_B']:>9.4f} "
+                         f"{r['stayed_safe']:>7.1%} {_share(r['stayed_safe_y1_nonnegative']):>7} {r['left_envelope']:>8.1%} {r['left_moving_outward']:>8.1%} {r['min_B']:>9.4f} "
                          f"{r['min_y2_nominal']:>9.3f} {r['intervention_share']:>8.2%} {r['skipped_share']:>8.1%} "
                          f"{r['infeasible_steps']:>7d} {r['max_correction']:>8.4g} {r['diverged']:>4d}")
-        lines.append("safe: min B >= 0 over the run; left env / outward: ever outside the certified (theta, |Omega|) region, "
+        lines.append("safe: min B >= 0 over the run; safe|y1: the same among runs starting with y1 = Bdot + mu1 B >= 0 (the "
+                     "exponential CBF's guarantee needs it); left env / outward: ever outside the certified (theta, |Omega|) region, "
                      "and doing so with theta increasing; min y2: worst-case y2 of the NOMINAL law along the runs; "
                      "interv./skipped: share of steps the filter changed / skipped; infeas.: steps with no bounded torque "
                      "satisfying the constraint; max|du|: largest |tau - tau_nom| (N m); div.: runs whose state blew up "
@@ -382,6 +388,10 @@ class MonteCarloResult:
 
         d = Path(directory)
         return plot_phase_portraits(self, regions, barrier, d / "phase") + plot_time_series(self, d / "timeseries")
+
+
+def _share(value: float | None) -> str:
+    return "-" if value is None else f"{value:.1%}"
 
 
 def _jsonable(value: Any) -> Any:

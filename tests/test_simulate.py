@@ -1,0 +1,159 @@
+"""Closed-loop simulation, Monte Carlo study, [simulation]/[filter] tables and gebc simulate."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from gebc import so3
+from gebc.cli import app
+from gebc.conditions import Conditions
+from gebc.config import ConfigError, load_scenario, scenario_from_dict
+from gebc.controllers import paper_controller
+from gebc.errors import InputError
+from gebc.model import AttitudeSystem, Uncertainty
+from gebc.results import EnvelopeResult
+from gebc.safety_filter import CertifiedRegion, FilterSettings
+from gebc.simulate import InitialState, SimulationSettings, fastest_rate, sample_starts, simulate_batch, step_size
+
+from helpers import PAPER_J, paper_barrier
+
+ROOT = Path(__file__).resolve().parents[1]
+ENVELOPE = ROOT / "docs" / "paper-gains-reordered" / "envelope.json"
+TOML = (ROOT / "examples" / "paper-gains-reordered.toml").read_text()
+
+
+@pytest.fixture(scope="module")
+def k1():
+    cond = Conditions(AttitudeSystem(PAPER_J, Uncertainty.box(0.3)), paper_controller("K1", reading="reordered"), paper_barrier())
+    return cond, CertifiedRegion.from_envelope(EnvelopeResult.load(ENVELOPE), cond)
+
+
+def test_starts_lie_where_asked(k1):
+    _, region = k1
+    rng = np.random.default_rng(3)
+    for where, inside in (("inside", True), ("band", False)):
+        R, W = sample_starts(region, 500, rng, where, band=0.5)
+        theta, _ = so3.log(R)
+        speed = np.linalg.norm(W, axis=1)
+        assert np.all(region.contains(theta, speed) == inside)
+        if where == "band":
+            assert np.all(speed <= 1.5 * region.value(theta) * (1 + 1e-12))
+
+
+def test_filtered_runs_keep_B_nonnegative_where_feasible():
+    """A weakly damped controller, starts outside its (empty-ish) certified set with y1(0) >= 0
+    (the exponential CBF's premise), worst-case disturbance: unfiltered, some runs leave the
+    safe set (so the test can fail); filtered, every run whose QP stayed feasible keeps B >= 0."""
+    from gebc.controllers import EulerPD
+
+    weak = Conditions(AttitudeSystem(PAPER_J, Uncertainty.box(0.3)), EulerPD(kp=0.5, kd=0.004, name="weak"), paper_barrier())
+    rng = np.random.default_rng(7)
+    n = 60
+    theta = np.radians(rng.uniform(5, 38, n))
+    xi = rng.normal(size=(n, 3))
+    xi /= np.linalg.norm(xi, axis=1, keepdims=True)
+    B0 = weak.barrier.D - 1 + np.cos(theta)
+    speed = rng.uniform(0.2, 1.0, n) * weak.barrier.mu1 * B0 / np.sin(theta)  # outward, below the cap: y1(0) >= 0
+    R0, W0 = so3.exp(theta, xi), speed[:, None] * xi
+    settings = SimulationSettings(duration=0.8, disturbance="adversarial", keep=2)
+    on = simulate_batch(weak, R0, W0, settings, filter=FilterSettings().build(weak))
+    off = simulate_batch(weak, R0, W0, settings)
+    assert np.all(on.summary.start_y1 >= 0)
+    assert np.sum(off.summary.min_B < 0) >= 5
+    feasible = (on.summary.infeasible_steps == 0) & ~on.summary.diverged
+    assert feasible.sum() >= 50
+    assert np.all(on.summary.min_B[feasible] >= -1e-9)
+    assert on.summary.active_steps.sum() > 0 and on.summary.solver_violations.sum() == 0
+
+
+def test_inside_runs_skip_and_match_the_unfiltered_loop(k1):
+    """Inside the envelope the skip applies u_nom: the filtered and unfiltered runs coincide
+    exactly until a run leaves the region."""
+    cond, region = k1
+    settings = SimulationSettings(duration=0.2, disturbance="constant", keep=3)
+    R0, W0 = sample_starts(region, 20, np.random.default_rng(11), "inside")
+    on = simulate_batch(cond, R0, W0, settings, filter=FilterSettings().build(cond, region), region=region, starts="inside")
+    off = simulate_batch(cond, R0, W0, settings, region=region, starts="inside")
+    stayed = ~on.summary.left_envelope[:3]
+    assert on.summary.skipped_steps.sum() > 0.9 * 20 * on.steps
+    assert np.array_equal(on.trajectories.theta[stayed], off.trajectories.theta[stayed])
+
+
+def test_step_size_is_checked_against_the_fastest_mode():
+    stiff = Conditions(AttitudeSystem(PAPER_J, Uncertainty.box(0.3)), paper_controller("K1"), paper_barrier())  # printed: kd/J ~ 2200 1/s
+    rate = fastest_rate(stiff)
+    assert 2000 < rate < 4000
+    assert step_size(stiff, SimulationSettings()) == pytest.approx(1 / rate)
+    with pytest.raises(InputError, match="simulation.dt"):
+        step_size(stiff, SimulationSettings(dt=1e-3))
+
+
+def test_torque_bounds_too_small_are_refused(k1):
+    cond, _ = k1
+    with pytest.raises(InputError, match="filter.torque_max.*infeasible"):
+        FilterSettings(torque_max=(1e-4, 1e-4, 1e-4)).build(cond)
+    FilterSettings(torque_max=(0.3, 0.3, 0.05)).build(cond)
+
+
+@pytest.mark.parametrize("table, field", [
+    ("[simulation]\nduration = 0\n", "simulation.duration"),
+    ("[simulation]\nspeed = 1\n", "simulation.speed"),
+    ("[simulation]\ndisturbance = 'gusty'\n", "simulation.disturbance"),
+    ("[simulation]\nmonte_carlo = 0\n", "simulation.monte_carlo"),
+    ("[filter]\ntorque_max = [0.1, -0.1, 0.1]\n", "filter.torque_max"),
+    ("[filter]\nsolver = 'cplex'\n", "filter.solver"),
+    ("[filter]\nbounds = 1\n", "filter.bounds"),
+    ("[[simulation.initial]]\ntheta_deg = 200\naxis = [1, 0, 0]\nomega = [0, 0, 0]\n", "simulation.initial[0].theta"),
+    ("[[simulation.initial]]\ntheta = 0.1\naxis = [0, 0, 0]\nomega = [0, 0, 0]\n", "simulation.initial[0].axis"),
+])
+def test_bad_simulation_tables_name_the_key(tmp_path, table, field):
+    p = tmp_path / "bad.toml"
+    p.write_text(TOML.replace("[algorithm]", table + "\n[algorithm]"))
+    with pytest.raises(ConfigError) as err:
+        load_scenario(p)
+    assert str(err.value).startswith(field) and "bad.toml" in str(err.value)
+
+
+def test_cli_simulate_writes_reports_and_plots(tmp_path):
+    scenario = tmp_path / "s.toml"
+    scenario.write_text(TOML.replace("[algorithm]", "[filter]\ntorque_max = [0.3, 0.3, 0.05]\n\n[[simulation.initial]]\n"
+                                                     "theta_deg = 30\naxis = [1, 0, 0]\nomega = [1.5, 0, 0]\n\n[algorithm]"))
+    out = tmp_path / "sim"
+    res = CliRunner().invoke(app, ["simulate", str(scenario), "--envelope", str(ENVELOPE), "-n", "6", "--duration", "0.1",
+                                   "--out", str(out), "--no-progress"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads((out / "summary.json").read_text())
+    batches = summary["batches"]
+    assert {(b["controller"], b["starts"], b["filter"]) for b in batches} == {
+        (c, s, f) for c in ("K1", "K2") for s in ("inside", "band", "given") for f in (False, True)}
+    assert all(b["runs"] == (1 if b["starts"] == "given" else 6) for b in batches)
+    for name in ("summary.txt", "trajectories.npz", "trajectories.json", "phase.png", "phase.svg", "timeseries.png"):
+        assert (out / name).stat().st_size > 0
+    arrays = np.load(out / "trajectories.npz")
+    assert arrays["batch0_theta"].shape[1] == batches[0]["steps"] + 1
+
+
+def test_cli_simulate_rejects_bad_options_before_work(tmp_path):
+    res = CliRunner().invoke(app, ["simulate", str(ROOT / "examples" / "paper-gains-reordered.toml"), "--envelope", str(ENVELOPE),
+                                   "--disturbance", "gusty", "--out", str(tmp_path / "x")])
+    assert res.exit_code == 2 and "simulation.disturbance" in res.output
+    assert not (tmp_path / "x").exists()
+    other = CliRunner().invoke(app, ["simulate", str(ROOT / "examples" / "paper.toml"), "--envelope", str(ENVELOPE),
+                                     "--out", str(tmp_path / "y"), "-n", "2"])
+    assert other.exit_code == 2 and "another model" in other.output
+
+
+def test_initial_state_validation():
+    with pytest.raises(InputError, match="theta"):
+        InitialState(3.5, (1, 0, 0), (0, 0, 0))
+    s = InitialState(0.2, (0, 0, 2), (0.1, 0, 0))
+    assert s.axis == (0.0, 0.0, 1.0)
+    with pytest.raises(InputError, match="simulation.dt"):
+        SimulationSettings(duration=1.0, dt=2.0)
+    scenario_from_dict({"system": {"J": list(PAPER_J)}, "barrier": {"D": 0.234, "lambda1": 20, "lambda2": 12},
+                        "controllers": [{"preset": "K1"}], "simulation": {"duration": 1.0}})
