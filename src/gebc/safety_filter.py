@@ -272,7 +272,9 @@ def solve_projection_qp(b: np.ndarray, need: float, tau_nom: np.ndarray, tau_max
     x = solve_qp(np.eye(3), -tau_nom, -b[None, :], np.array([-need]), lb=-tau_max, ub=tau_max, solver=solver)
     if x is None:
         raise RuntimeError(f"QP solver {solver} failed on a feasible QP: b={b.tolist()}, need={need}, tau_nom={tau_nom.tolist()}")
-    return np.asarray(x)
+    # solvers return bound-active components up to a rounding error outside the box (daqp: 1 ulp,
+    # iterative solvers: their tolerance); the actuators' limits are hard, the margin absorbs the rest
+    return np.clip(np.asarray(x, dtype=float), -tau_max, tau_max)
 
 
 @dataclass(frozen=True)
