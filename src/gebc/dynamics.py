@@ -14,6 +14,7 @@ runs in lockstep and makes piecewise-constant disturbances switch exactly on the
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Callable, Literal
 
 import numpy as np
@@ -85,11 +86,11 @@ class RigidBody:
 
     system: AttitudeSystem
 
-    @property
+    @cached_property
     def J(self) -> Array:
         return self.system.J_array
 
-    @property
+    @cached_property
     def J_inverse(self) -> Array:
         return np.linalg.inv(self.system.J_array)
 
