@@ -156,10 +156,29 @@ def simulate(
                              filters=(False, True) if filter is None else (filter,), scenario={"name": sc.name, "path": str(scenario), **sc.source},
                              filter_settings=sc.filter.as_dict(), envelope_path=str(env_path), progress=progress)
         files = mc.save(out_dir) + mc.plot(out_dir, regions, sc.barrier)
+        flights = []
+        if sc.quadrotor is not None:
+            for c in sc.controllers:
+                for filtered in (False, True) if filter is None else (filter,):
+                    flight = sc.quadrotor.simulate(sc.system, c, sc.barrier, filter=filtered, disturbance=settings.disturbance,
+                                                   seed=settings.seed, region=regions[c.name], solver=sc.filter.solver)
+                    stem = out_dir / "quadrotor" / f"{c.name}-{'filter' if filtered else 'nominal'}"
+                    files += list(flight.save(stem)) + list(flight.plot(stem))
+                    flights.append((c.name, filtered, flight.summary()))
     except (GebcError, ValueError, OSError) as err:
         _fail(err)
         return
     typer.echo(mc.table())
+    if flights:
+        typer.echo("\nquadrotor flights (" + settings.disturbance + " attitude disturbance):")
+        keys = [k for k in flights[0][2] if k.startswith("min_h_")]
+        typer.echo(f"{'controller':>10} {'filter':>6} " + " ".join(f"{k[4:]:>14}" for k in keys)
+                   + f" {'min B':>8} {'infeasible':>10} {'active':>7} {'max|df| N':>9} {'max|dtau|':>9} {'goal err m':>10}")
+        for name, filtered, sm in flights:
+            typer.echo(f"{name:>10} {'on' if filtered else 'off':>6} " + " ".join(f"{sm[k]:>14.4f}" for k in keys)
+                       + f" {sm['min_B']:>8.4f} {sm['infeasible_steps']:>10d} {sm['active_steps']:>7d} {sm['max_thrust_change']:>9.3f}"
+                       f" {sm['max_torque_change']:>9.4f} {sm['final_position_error']:>10.3f}")
+        typer.echo(f"skip: {flights[-1][2]['skip']}")
     typer.echo(f"\nenvelope {env_path}; disturbance {settings.disturbance}; {settings.duration} s per run; seed {settings.seed}")
     typer.echo("wrote " + ", ".join(str(f) for f in files))
 

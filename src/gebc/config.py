@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -51,7 +51,7 @@ class Scenario:
     path: str | None = None
     simulation: SimulationSettings = field(default_factory=SimulationSettings)
     filter: FilterSettings = field(default_factory=FilterSettings)
-    quadrotor: dict | None = None
+    quadrotor: Any = None          # gebc.quadrotor.QuadrotorSetup of a [quadrotor] table
 
     def controller(self, name: str) -> Controller:
         for c in self.controllers:
@@ -256,8 +256,15 @@ def scenario_from_dict(data: dict, path: str | None = None) -> Scenario:
     if len(set(names)) != len(names):
         raise InputError("controllers", f"controller names must be unique, got {names}", "set name = '...' on each")
     name = _string(t.get("name", Path(path).stem if path else "scenario"), "name")
-    quad = t.get("quadrotor")
-    if quad is not None and not isinstance(quad, dict):
-        raise InputError("quadrotor", "expected a table ([quadrotor])")
+    quad = None
+    if "quadrotor" in t:
+        from .quadrotor import quadrotor_from_dict
+
+        if not isinstance(t["quadrotor"], dict):
+            raise InputError("quadrotor", "expected a table ([quadrotor])")
+        quad = quadrotor_from_dict(t["quadrotor"])
+    filt = _filter(t.get("filter"), path)
+    if quad is not None and filt.torque_max is None:  # the attitude filter flies the same actuators
+        filt = replace(filt, torque_max=tuple(float(x) for x in quad.params.torque_max))
     return Scenario(name, system, barrier, controllers, _settings(t.get("algorithm")), data, path,
-                    _simulation(t.get("simulation")), _filter(t.get("filter"), path), quad)
+                    _simulation(t.get("simulation")), filt, quad)

@@ -216,14 +216,17 @@ class AttitudeFilter:
         R, W = np.asarray(R, dtype=float), np.asarray(W, dtype=float)
         tau_nom = np.asarray(tau_nominal, dtype=float)
         n = len(W)
+        infeasible = np.zeros(n, dtype=bool)
+        in_bounds = np.ones(n, dtype=bool) if self.tau_max is None else (np.abs(tau_nom) <= self.tau_max).all(axis=-1)
+        if self.skipping:
+            cos_theta = 0.5 * (R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1.0)
+            skipped = in_bounds & self.region.contains(np.arccos(np.clip(cos_theta, -1.0, 1.0)), np.sqrt(np.einsum("ij,ij->i", W, W)))
+            if skipped.all():  # the constant-time path: the proof says tau_nom satisfies the constraint
+                return FilterOutput(tau_nom, tau_nom, skipped, infeasible, infeasible, np.full(n, np.nan))
+        else:
+            skipped = np.zeros(n, dtype=bool)
         tau = tau_nom.copy()
         y2 = np.full(n, np.nan)
-        infeasible = np.zeros(n, dtype=bool)
-        in_bounds = np.ones(n, dtype=bool) if self.tau_max is None else np.all(np.abs(tau_nom) <= self.tau_max, axis=-1)
-        skipped = np.zeros(n, dtype=bool)
-        if self.skipping:
-            theta = np.arccos(np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0))
-            skipped = in_bounds & self.region.contains(theta, np.linalg.norm(W, axis=-1))
         todo = np.flatnonzero(~skipped)
         if len(todo):
             a, b = self.constraint(R[todo], W[todo])
