@@ -1,6 +1,7 @@
 """Envelopes: Algorithm 1 and the direct bracket agree, certified values survive an independent
 falsifier, the theta -> 0 limit, resume after a kill, results on disk and plots."""
 
+import glob
 import json
 import math
 import os
@@ -138,6 +139,24 @@ def test_results_round_trip_and_plot(tmp_path, small_runs):
     assert "K1" in summary and "K2acc" in summary
 
 
+def _workers_exit(marker: str, timeout: float = 5.0) -> bool:
+    """True once no process whose command line contains ``marker`` is left (Linux /proc)."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        alive = []
+        for cmdline in glob.glob("/proc/[0-9]*/cmdline"):
+            try:
+                with open(cmdline, "rb") as f:
+                    if marker.encode() in f.read():
+                        alive.append(cmdline)
+            except OSError:
+                continue
+        if not alive:
+            return True
+        time.sleep(0.1)
+    return False
+
+
 def test_resume_after_kill_gives_identical_result(tmp_path):
     scenario = tmp_path / "s.toml"
     text = open(os.path.join(EXAMPLES, "paper-gains-reordered.toml")).read()
@@ -153,6 +172,7 @@ def test_resume_after_kill_gives_identical_result(tmp_path):
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
+    assert _workers_exit(str(out)), "worker processes outlived the killed run"
     finished = sorted(p.name for p in (out / "slices").glob("*.json"))
     assert 0 < len(finished) < 16 and not (out / "envelope.json").exists()
     stamps = {p: (out / "slices" / p).stat().st_mtime_ns for p in finished}

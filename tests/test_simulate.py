@@ -82,6 +82,7 @@ def test_inside_runs_skip_and_match_the_unfiltered_loop(k1):
     stayed = ~on.summary.left_envelope[:3]
     assert on.summary.skipped_steps.sum() > 0.9 * 20 * on.steps
     assert np.array_equal(on.trajectories.theta[stayed], off.trajectories.theta[stayed])
+    assert np.all(on.summary.min_y2_inside >= 0)  # the envelope's proof, checked at every visited state inside it
 
 
 def test_step_size_is_checked_against_the_fastest_mode():

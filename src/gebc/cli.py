@@ -30,6 +30,7 @@ def envelope(
     scheduler: Optional[str] = typer.Option(None, help="Dask scheduler address, to run slices on a cluster"),
     backend: Optional[str] = typer.Option(None, help="decider of Algorithm 1's queries: gebc (default), z3, dreal or codac"),
     dump_queries: Optional[Path] = typer.Option(None, help="write every Algorithm 1 query here as a dReal-dialect SMT-LIB2 file"),
+    full_brackets: bool = typer.Option(False, "--full-brackets", help="bracket every slice's own limit within delta (the raw per-slice limits); default: early clip, a slice only proves what the monotone clip keeps (same envelope, less work)"),
     plot: bool = typer.Option(True, help="also write envelope.png / envelope.svg"),
     progress: bool = typer.Option(True, help="show a progress bar"),
 ) -> None:
@@ -42,7 +43,8 @@ def envelope(
     try:
         sc = load_scenario(scenario)
         changes = {k: v for k, v in {"algorithm": algorithm, "slices": slices, "delta": delta, "backend": backend,
-                                     "dump_queries": None if dump_queries is None else str(dump_queries)}.items() if v is not None}
+                                     "dump_queries": None if dump_queries is None else str(dump_queries),
+                                     "clip_early": False if full_brackets else None}.items() if v is not None}
         settings = replace(sc.settings, **changes) if changes else sc.settings
         out_dir = out or Path("out") / scenario.stem
         result = compute_envelope(sc.system, sc.barrier, sc.controllers, settings, out_dir=out_dir, jobs=jobs, scheduler=scheduler,
@@ -116,6 +118,7 @@ def simulate(
     duration: Optional[float] = typer.Option(None, help="simulated time per run (s)"),
     dt: Optional[float] = typer.Option(None, help="integrator step (s); default automatic"),
     seed: Optional[int] = typer.Option(None, help="random seed of the starts and disturbances"),
+    fallback: Optional[str] = typer.Option(None, help="what an infeasible filter step applies: nominal (clipped) or least-violation (default: [filter] fallback)"),
     band: Optional[float] = typer.Option(None, help="outside starts have V(theta) < |Omega| <= (1 + band) V(theta) (default: [simulation] band)"),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="output directory (default: out/<scenario>/simulation)"),
     progress: bool = typer.Option(True, help="show progress bars"),
@@ -135,6 +138,8 @@ def simulate(
         changes = {k: v for k, v in {"monte_carlo": monte_carlo, "disturbance": disturbance, "duration": duration, "dt": dt, "seed": seed, "band": band}.items()
                    if v is not None}
         settings = replace(sc.simulation, **changes) if changes else sc.simulation
+        if fallback is not None:
+            sc.filter = replace(sc.filter, fallback=fallback)
         env_path = envelope or (Path(sc.filter.envelope) if sc.filter.envelope else Path("out") / scenario.stem / "envelope.json")
         out_dir = out or Path("out") / scenario.stem / "simulation"
         conditions = {c.name: Conditions(sc.system, c, sc.barrier) for c in sc.controllers}

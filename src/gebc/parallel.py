@@ -8,6 +8,9 @@ inherited without pickling; a Dask cluster receives the arguments by cloudpickle
 from __future__ import annotations
 
 import multiprocessing
+import os
+import threading
+import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Any, Callable, Iterable, Iterator
 
@@ -31,7 +34,7 @@ def run_tasks(function: Callable[..., Any], tasks: Iterable[tuple], *, jobs: int
             yield args, function(*args)
         return
     context = multiprocessing.get_context("fork")
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=context) as pool:
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=context, initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
         pending = {pool.submit(function, *args): args for args in tasks}
         try:
             while pending:
@@ -43,6 +46,18 @@ def run_tasks(function: Callable[..., Any], tasks: Iterable[tuple], *, jobs: int
             for future in pending:
                 future.cancel()
             raise
+
+
+def _exit_with_parent(parent: int) -> None:
+    """Worker initializer: end the worker when its parent dies (a ``kill -9`` of ``gebc envelope``
+    would otherwise leave the pool's workers waiting forever on their queue)."""
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="gebc-parent-watch").start()
 
 
 def _run_dask(function: Callable[..., Any], tasks: list[tuple], scheduler: str) -> Iterator[tuple[tuple, Any]]:

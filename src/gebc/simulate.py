@@ -154,6 +154,7 @@ class RunSummary:
 
     min_B: np.ndarray
     min_y2_nominal: np.ndarray      # worst-case y2 of the nominal law along the run
+    min_y2_inside: np.ndarray       # the same, only at states inside the certified region (the proof says >= 0)
     left_envelope: np.ndarray       # ever outside the certified region
     exit_time: np.ndarray           # first time outside (NaN: never)
     exit_theta: np.ndarray
@@ -218,6 +219,7 @@ class SimulationResult:
             "left_moving_outward": float(np.mean(left & s.exit_outward)),
             "min_B": float(s.min_B.min()),
             "min_y2_nominal": float(np.min(s.min_y2_nominal)),
+            "min_y2_inside_envelope": float(np.min(s.min_y2_inside)),
             "intervention_share": float(s.active_steps.sum() / (n * self.steps)),
             "skipped_share": float(s.skipped_steps.sum() / (n * self.steps)),
             "infeasible_steps": int(s.infeasible_steps.sum()),
@@ -282,7 +284,7 @@ def simulate_batch(conditions: Conditions, R0: np.ndarray, W0: np.ndarray, setti
                       np.zeros((keep, T), bool), np.zeros((keep, T), bool), np.zeros((keep, T), bool))
     theta0, _ = so3.log(R0)
     nan = np.full(n, np.nan)
-    sm = RunSummary(np.full(n, np.inf), np.full(n, np.inf), np.zeros(n, bool), nan.copy(), nan.copy(), nan.copy(), np.zeros(n, bool),
+    sm = RunSummary(np.full(n, np.inf), np.full(n, np.inf), np.full(n, np.inf), np.zeros(n, bool), nan.copy(), nan.copy(), nan.copy(), np.zeros(n, bool),
                     np.zeros(n, int), np.zeros(n, int), np.zeros(n, int), np.zeros(n, int), np.zeros(n), theta0, np.linalg.norm(W0, axis=1),
                     np.zeros(n, bool), np.full(n, np.nan))
     R, W = np.array(R0, dtype=float), np.array(W0, dtype=float)
@@ -295,7 +297,9 @@ def simulate_batch(conditions: Conditions, R0: np.ndarray, W0: np.ndarray, setti
         ctrl = conditions.controller
         tau_nom = loop.body.torque(ctrl(R, W), ctrl.output)
         a, b = loop.constraint(R, W)
-        np.minimum(sm.min_y2_nominal, a + np.einsum("ij,ij->i", b, tau_nom), out=sm.min_y2_nominal)
+        y2_nominal = a + np.einsum("ij,ij->i", b, tau_nom)
+        np.minimum(sm.min_y2_nominal, y2_nominal, out=sm.min_y2_nominal)
+        np.minimum(sm.min_y2_inside, np.where(inside, y2_nominal, np.inf), out=sm.min_y2_inside)
         np.minimum(sm.min_B, B, out=sm.min_B)
         if k == 0:
             sm.start_y1[:] = -np.sin(theta) * np.einsum("ij,ij->i", xi, W) + conditions.barrier.mu1 * B
@@ -346,16 +350,17 @@ class MonteCarloResult:
     def table(self) -> str:
         """One line per batch: the shares and counts the README quotes."""
         head = (f"{'controller':>10} {'starts':>7} {'filter':>6} {'runs':>5} {'safe':>7} {'safe|y1':>7} {'left env':>8} {'outward':>8} "
-                f"{'min B':>9} {'min y2':>9} {'interv.':>8} {'skipped':>8} {'infeas.':>7} {'max|du|':>8} {'div.':>4}")
+                f"{'min B':>9} {'min y2':>9} {'y2 in env':>9} {'interv.':>8} {'skipped':>8} {'infeas.':>7} {'max|du|':>8} {'div.':>4}")
         lines = [head, "-" * len(head)]
         for r in self.reports():
             lines.append(f"{r['controller']:>10} {r['starts']:>7} {'on' if r['filter'] else 'off':>6} {r['runs']:>5} "
                          f"{r['stayed_safe']:>7.1%} {_share(r['stayed_safe_y1_nonnegative']):>7} {r['left_envelope']:>8.1%} {r['left_moving_outward']:>8.1%} {r['min_B']:>9.4f} "
-                         f"{r['min_y2_nominal']:>9.3f} {r['intervention_share']:>8.2%} {r['skipped_share']:>8.1%} "
+                         f"{r['min_y2_nominal']:>9.3f} {r['min_y2_inside_envelope']:>9.3f} {r['intervention_share']:>8.2%} {r['skipped_share']:>8.1%} "
                          f"{r['infeasible_steps']:>7d} {r['max_correction']:>8.4g} {r['diverged']:>4d}")
         lines.append("safe: min B >= 0 over the run; safe|y1: the same among runs starting with y1 = Bdot + mu1 B >= 0 (the "
                      "exponential CBF's guarantee needs it); left env / outward: ever outside the certified (theta, |Omega|) region, "
-                     "and doing so with theta increasing; min y2: worst-case y2 of the NOMINAL law along the runs; "
+                     "and doing so with theta increasing; min y2: worst-case y2 of the NOMINAL law along the runs, and (y2 in env) at the visited states inside the certified region, "
+                     "which the proof says is >= 0; "
                      "interv./skipped: share of steps the filter changed / skipped; infeas.: steps with no bounded torque "
                      "satisfying the constraint; max|du|: largest |tau - tau_nom| (N m); div.: runs whose state blew up "
                      "(an unbounded filter asking for unbounded torque near theta = 0), frozen there")
