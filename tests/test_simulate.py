@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from gebc import so3
 from gebc.cli import app
-from gebc.conditions import Conditions
+from gebc.conditions import STATE_SYMBOLS as STATE, Conditions
 from gebc.config import ConfigError, load_scenario, scenario_from_dict
 from gebc.controllers import paper_controller
 from gebc.errors import InputError
@@ -69,6 +69,35 @@ def test_filtered_runs_keep_B_nonnegative_where_feasible():
     assert feasible.sum() >= 50
     assert np.all(on.summary.min_B[feasible] >= -1e-9)
     assert on.summary.active_steps.sum() > 0 and on.summary.solver_violations.sum() == 0
+
+
+def test_filtered_torque_satisfies_the_constraint_rigorously_along_trajectories(k1):
+    """At every recorded state of filtered runs from the band, where the filter evaluated the
+    constraint and it was feasible, the applied torque gives y2 >= 0 by outward-rounded
+    interval arithmetic (state widened by an ulp)."""
+    from gebc import intervals
+    from gebc.conditions import COMMAND
+    from gebc.evaluators import Program
+
+    cond, region = k1
+    settings = SimulationSettings(duration=0.5, disturbance="adversarial", keep=12)
+    R0, W0 = sample_starts(region, 12, np.random.default_rng(5), "band", band=1.5)
+    flt = FilterSettings(torque_max=(0.3, 0.3, 0.05)).build(cond, region)
+    run = simulate_batch(cond, R0, W0, settings, filter=flt, region=region, starts="band")
+    tr = run.trajectories
+    checked = tr.active[:, :-1] & ~tr.infeasible[:, :-1]
+    assert checked.sum() >= 50
+    r, k = np.nonzero(checked)
+    theta = np.linalg.norm(tr.rotation[r, k], axis=-1)
+    xi = tr.rotation[r, k] / theta[:, None]
+    a, b = cond.command_affine(output="torque")
+    y2 = Program([a + sum(bi * ui for bi, ui in zip(b, COMMAND))], [*STATE, *COMMAND])
+    widen = lambda x: intervals.Interval(np.nextafter(x, -np.inf), np.nextafter(x, np.inf))
+    point = lambda x: intervals.Interval(x, x)
+    inputs = [widen(theta)] + [widen(xi[:, i]) for i in range(3)] + [widen(tr.omega[r, k, i]) for i in range(3)] \
+        + [point(tr.tau[r, k, i]) for i in range(3)]
+    (enclosure,) = y2.run(intervals, inputs)
+    assert np.all(enclosure.lo >= 0), float(np.min(enclosure.lo))
 
 
 def test_inside_runs_skip_and_match_the_unfiltered_loop(k1):

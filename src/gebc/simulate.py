@@ -183,6 +183,8 @@ class Trajectories:
     active: np.ndarray
     infeasible: np.ndarray
     inside: np.ndarray             # inside the certified region
+    rotation: np.ndarray           # rotation vector theta xi of R (K, T, 3)
+    tau: np.ndarray                # torque applied from sample k to k + 1 (K, T, 3; the last one is 0)
 
 
 @dataclass
@@ -281,7 +283,8 @@ def simulate_batch(conditions: Conditions, R0: np.ndarray, W0: np.ndarray, setti
     keep = min(settings.keep, n)
     T = steps + 1
     tr = Trajectories(np.arange(T) * dt, np.zeros((keep, T)), np.zeros((keep, T, 3)), np.zeros((keep, T)), np.zeros((keep, T)),
-                      np.zeros((keep, T), bool), np.zeros((keep, T), bool), np.zeros((keep, T), bool))
+                      np.zeros((keep, T), bool), np.zeros((keep, T), bool), np.zeros((keep, T), bool), np.zeros((keep, T, 3)),
+                      np.zeros((keep, T, 3)))
     theta0, _ = so3.log(R0)
     nan = np.full(n, np.nan)
     sm = RunSummary(np.full(n, np.inf), np.full(n, np.inf), np.full(n, np.inf), np.zeros(n, bool), nan.copy(), nan.copy(), nan.copy(), np.zeros(n, bool),
@@ -309,6 +312,7 @@ def simulate_batch(conditions: Conditions, R0: np.ndarray, W0: np.ndarray, setti
             sm.exit_time[exits], sm.exit_theta[exits], sm.exit_omega[exits] = k * dt, theta[exits], speed[exits]
             sm.exit_outward[exits] = np.einsum("ij,ij->i", xi[exits], W[exits]) > 0
         tr.theta[:, k], tr.omega[:, k], tr.B[:, k], tr.inside[:, k] = theta[:keep], W[:keep], B[:keep], inside[:keep]
+        tr.rotation[:, k] = theta[:keep, None] * xi[:keep]
         if k == steps:
             break
         loop.capture = True
@@ -317,7 +321,8 @@ def simulate_batch(conditions: Conditions, R0: np.ndarray, W0: np.ndarray, setti
         bad = sm.diverged | ~np.all(np.isfinite(W_next), axis=1) | ~np.all(np.isfinite(R_next), axis=(1, 2)) | (np.abs(W_next).max(axis=1) > 1e4)
         sm.diverged |= bad
         R, W = np.where(bad[:, None, None], R, R_next), np.where(bad[:, None], W, W_next)
-        _, out = loop.last
+        tau_applied, out = loop.last
+        tr.tau[:, k] = tau_applied[:keep]
         if out is not None:
             sm.active_steps += out.active
             sm.skipped_steps += out.skipped
