@@ -187,3 +187,22 @@ def test_initial_state_validation():
         SimulationSettings(duration=1.0, dt=2.0)
     scenario_from_dict({"system": {"J": list(PAPER_J)}, "barrier": {"D": 0.234, "lambda1": 20, "lambda2": 12},
                         "controllers": [{"preset": "K1"}], "simulation": {"duration": 1.0}})
+
+
+def test_monte_carlo_resumes_finished_batches(k1, tmp_path, monkeypatch):
+    """Finished batches are read back on a rerun with the same inputs (no recomputation, same
+    figures) and recomputed when an input changes."""
+    import gebc.simulate as simulate
+
+    cond, region = k1
+    settings = SimulationSettings(duration=0.05, monte_carlo=4, keep=1)
+    build = lambda c, r: FilterSettings().build(c, r)
+    first = simulate.monte_carlo({"K1": cond}, {"K1": region}, settings, build, progress=False, cache=tmp_path)
+    assert len(list(tmp_path.glob("*.npz"))) == 4
+    monkeypatch.setattr(simulate, "simulate_batch", lambda *a, **k: pytest.fail("a finished batch was recomputed"))
+    again = simulate.monte_carlo({"K1": cond}, {"K1": region}, settings, build, progress=False, cache=tmp_path)
+    assert again.reports() == first.reports()
+    assert np.array_equal(again.batches[3].trajectories.tau, first.batches[3].trajectories.tau)
+    with pytest.raises(pytest.fail.Exception):
+        simulate.monte_carlo({"K1": cond}, {"K1": region}, SimulationSettings(duration=0.05, monte_carlo=4, keep=1, seed=1), build,
+                             progress=False, cache=tmp_path)

@@ -159,7 +159,8 @@ def simulate(
         regions = {name: CertifiedRegion.from_envelope(env, cond) for name, cond in conditions.items()}
         mc = run_monte_carlo(conditions, regions, settings, lambda cond, region: sc.filter.build(cond, region), tau_max=sc.filter.torque_max,
                              filters=(False, True) if filter is None else (filter,), scenario={"name": sc.name, "path": str(scenario), **sc.source},
-                             filter_settings=sc.filter.as_dict(), envelope_path=str(env_path), progress=progress)
+                             filter_settings=sc.filter.as_dict(), envelope_path=str(env_path), progress=progress,
+                             cache=out_dir / "batches")
         files = mc.save(out_dir) + mc.plot(out_dir, regions, sc.barrier)
         flights = []
         if sc.quadrotor is not None:

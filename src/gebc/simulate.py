@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -265,6 +265,41 @@ class ClosedLoop:
         return W, self.body.angular_acceleration(W, tau, d)
 
 
+def save_batch(result: SimulationResult, path: Path, key: str) -> None:
+    """Write one finished batch (arrays and scalars) so an interrupted study can resume."""
+    arrays = {f"summary_{k}": v for k, v in asdict(result.summary).items()}
+    arrays.update({f"trajectories_{k}": v for k, v in asdict(result.trajectories).items()})
+    scalars = {k: getattr(result, k) for k in ("controller", "starts", "filtered", "disturbance", "dt", "steps", "seconds", "skip_note")}
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez_compressed(tmp, key=np.array(key), scalars=np.array(json.dumps(scalars)), **arrays)
+    tmp.replace(path)
+
+
+def load_batch(path: Path, key: str) -> SimulationResult | None:
+    """The batch stored at ``path`` if it was computed for ``key``, else None."""
+    try:
+        with np.load(path) as data:
+            if str(data["key"]) != key:
+                return None
+            scalars = json.loads(str(data["scalars"]))
+            summary = RunSummary(**{f.name: data[f"summary_{f.name}"] for f in fields(RunSummary)})
+            trajectories = Trajectories(**{f.name: data[f"trajectories_{f.name}"] for f in fields(Trajectories)})
+    except (OSError, KeyError, ValueError):
+        return None
+    return SimulationResult(summary=summary, trajectories=trajectories, **scalars)
+
+
+def batch_key(*parts: Any) -> str:
+    """A hash of everything a batch depends on (scenario, settings, starts, envelope, version)."""
+    import hashlib
+    from importlib import metadata
+
+    h = hashlib.sha256(metadata.version("gebc").encode())
+    for part in parts:
+        h.update(part.tobytes() if isinstance(part, np.ndarray) else json.dumps(part, sort_keys=True, default=_jsonable).encode())
+    return h.hexdigest()
+
+
 def simulate_batch(conditions: Conditions, R0: np.ndarray, W0: np.ndarray, settings: SimulationSettings, *,
                    filter: AttitudeFilter | None = None, region: CertifiedRegion | None = None, starts: str = "given",
                    seed_offset: int = 0, tau_max: np.ndarray | None = None) -> SimulationResult:
@@ -417,13 +452,15 @@ def _jsonable(value: Any) -> Any:
 def monte_carlo(conditions_by_controller: dict[str, Conditions], regions: dict[str, CertifiedRegion], settings: SimulationSettings,
                 make_filter: Any, *, tau_max: Sequence[float] | None = None, filters: Sequence[bool] = (False, True), starts: Sequence[str] = START_SETS,
                 scenario: dict | None = None, filter_settings: dict | None = None, envelope_path: str | None = None,
-                progress: bool = True) -> MonteCarloResult:
+                progress: bool = True, cache: str | Path | None = None) -> MonteCarloResult:
     """For every controller: sample ``settings.monte_carlo`` starts in each start set (the same
     starts with and without the filter), simulate, and collect the batches.
 
     ``make_filter(conditions, region)`` builds the controller's :class:`AttitudeFilter`;
     ``tau_max`` clips the unfiltered torque to the same actuator limits.
     Explicit ``settings.initial`` states, when given, are simulated as one more batch.
+    ``cache``: a directory where every finished batch is written at once and, on a rerun with
+    the same inputs, read back instead of recomputed (an interrupted study loses no batch).
     """
     from tqdm import tqdm
 
@@ -440,8 +477,25 @@ def monte_carlo(conditions_by_controller: dict[str, Conditions], regions: dict[s
             draws[name, where] = (explicit_starts(settings.initial) if where == "given"
                                   else sample_starts(region, settings.monte_carlo, rng_by_controller[name], where, settings.band))
         R0, W0 = draws[name, where]
+        path = key = None
+        if cache is not None:
+            key = batch_key(result.scenario, result.settings, result.filter_settings, name, where, filtered, tau_max,
+                            region.theta_edges, region.values, R0, W0)
+            path = Path(cache) / f"{_slug(name)}-{where}-{'filter' if filtered else 'nominal'}.npz"
+            done = load_batch(path, key)
+            if done is not None:
+                result.batches.append(done)
+                continue
         flt = make_filter(cond, region) if filtered else None
-        result.batches.append(simulate_batch(cond, R0, W0, settings, filter=flt, region=region, starts=where,
-                                             seed_offset=1000 * START_SETS.index(where) if where in START_SETS else 5000,
-                                             tau_max=None if tau_max is None else np.asarray(tau_max, dtype=float)))
+        batch = simulate_batch(cond, R0, W0, settings, filter=flt, region=region, starts=where,
+                               seed_offset=1000 * START_SETS.index(where) if where in START_SETS else 5000,
+                               tau_max=None if tau_max is None else np.asarray(tau_max, dtype=float))
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            save_batch(batch, path, key)
+        result.batches.append(batch)
     return result
+
+
+def _slug(name: str) -> str:
+    return "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in name)
