@@ -81,6 +81,34 @@ def assert_encloses(res, exact_fn, pts, skip=None):
     return checked
 
 
+def _below(x: float, e: Fraction) -> bool:
+    """x <= e for a float x (possibly infinite) and an exact rational e."""
+    return x == -np.inf or (x != np.inf and Fraction(x) <= e)
+
+
+def _above(x: float, e: Fraction) -> bool:
+    """x >= e for a float x (possibly infinite) and an exact rational e."""
+    return x == np.inf or (x != -np.inf and Fraction(x) >= e)
+
+
+def assert_encloses_exact(res, exact_fn, pts):
+    """Like :func:`assert_encloses` with an exact oracle: ``exact_fn`` gets the arguments as
+    ``Fraction`` (exact binary values) and returns a Fraction. mpmath at any fixed precision
+    rounds 1 + 1e-300 to 1, so it cannot see a missing outward rounding of a sum of very
+    different magnitudes; rational arithmetic can."""
+    lo, hi = np.broadcast_to(res.lo, pts[0].shape[:1]), np.broadcast_to(res.hi, pts[0].shape[:1])
+    checked = 0
+    for i in range(pts[0].shape[0]):
+        for j in range(pts[0].shape[1]):
+            args = [float(p[i, j]) for p in pts]
+            e = exact_fn(*[Fraction(a) for a in args])
+            assert _below(float(lo[i]), e) and _above(float(hi[i]), e), (
+                f"row {i}: args={args!r} exact={float(e)!r} not in [{lo[i]!r}, {hi[i]!r}]")
+            checked += 1
+    assert checked > 0
+    return checked
+
+
 def mp_pow(n):
     return lambda x: None if (x == 0 and n < 0) else x ** n
 
@@ -109,10 +137,25 @@ def test_binary_arith(name, fn, ex):
     assert res.shape == (N,)
     assert not np.any(np.isnan(res.lo) | np.isnan(res.hi))
     pa, pb = sample_points(rng, alo, ahi), sample_points(rng, blo, bhi)
-    assert_encloses(res, ex, [pa, pb])
+    # sums and products of two doubles are rational: check them exactly (see assert_encloses_exact)
+    check = assert_encloses if name in ("div", "op/") else assert_encloses_exact
+    check(res, ex, [pa, pb])
     # all four corner combinations
-    assert_encloses(res, ex, [np.stack([alo, ahi], 1).repeat(2, 1),
-                              np.tile(np.stack([blo, bhi], 1), 2)])
+    check(res, ex, [np.stack([alo, ahi], 1).repeat(2, 1),
+                    np.tile(np.stack([blo, bhi], 1), 2)])
+
+
+@pytest.mark.parametrize("op", ["add", "sub"])
+def test_sums_of_very_different_magnitudes_round_outward(op):
+    """1 + 1e-120 is not a double: the enclosure must reach past 1 (exact rational oracle)."""
+    rng = np.random.default_rng(zlib.crc32(op.encode()))
+    big = rng.choice([-1.0, 1.0], 400) * 10.0 ** rng.uniform(-5, 300, 400)
+    tiny = rng.choice([-1.0, 1.0], 400) * 10.0 ** rng.uniform(-320, -20, 400)
+    fn = getattr(I, op)
+    exact = (lambda a, b: a + b) if op == "add" else (lambda a, b: a - b)
+    for a, b in ((big, tiny), (tiny, big)):
+        res = fn(Interval(a), Interval(b))
+        assert_encloses_exact(res, exact, [a[:, None], b[:, None]])
 
 
 def test_arith_with_scalars_and_broadcast():
@@ -120,6 +163,8 @@ def test_arith_with_scalars_and_broadcast():
     lo, hi = rand_intervals(rng, 300)
     x = Interval(lo, hi)
     p = sample_points(rng, lo, hi)
+    assert_encloses_exact(x + 1.5, lambda t: t + Fraction(1.5), [p])
+    assert_encloses_exact(0.1 - x, lambda t: Fraction(0.1) - t, [p])
     for res, ex in [(x + 1.5, lambda t: t + mpmath.mpf(1.5)),
                     (2 * x, lambda t: 2 * t),
                     (0.1 - x, lambda t: mpmath.mpf(0.1) - t),

@@ -2,6 +2,7 @@
 witnesses whose negative value is confirmed by mpmath at high precision."""
 
 import math
+import zlib
 
 import mpmath
 import numpy as np
@@ -49,7 +50,7 @@ def mp_value(conditions: Conditions, theta: float, xi, omega) -> mpmath.mpf:
 def test_verified_regions_survive_dense_sampling(name):
     cond = CASES[name]
     rc = compile_condition(cond)
-    rng = np.random.default_rng(abs(hash(name)) % 2**32)
+    rng = np.random.default_rng(zlib.crc32(name.encode()))
     verified = refuted = 0
     for _ in range(12):
         a = rng.uniform(0, 0.6)
