@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -206,3 +207,24 @@ def test_monte_carlo_resumes_finished_batches(k1, tmp_path, monkeypatch):
     with pytest.raises(pytest.fail.Exception):
         simulate.monte_carlo({"K1": cond}, {"K1": region}, SimulationSettings(duration=0.05, monte_carlo=4, keep=1, seed=1), build,
                              progress=False, cache=tmp_path)
+
+
+def test_step_response_matches_the_linearised_loop():
+    """A 0.5 deg step about body x with the K1 gains (reordered): J th'' = -kd kp th - kd th', so
+    th(t) = th0 (s2 e^{s1 t} - s1 e^{s2 t}) / (s2 - s1); its 90 %->10 % and 2 % times, by root finding."""
+    from scipy.optimize import brentq
+
+    from gebc.simulate import step_response
+
+    cond = Conditions(AttitudeSystem(PAPER_J, Uncertainty.none()), paper_controller("K1", reading="reordered"), paper_barrier())
+    kd, kp, J = 0.025, 2.0, PAPER_J[0]
+    s1, s2 = sorted(np.real(np.roots([J, kd, kd * kp])), key=abs)  # real (overdamped); s1 the slow root
+    shape = lambda t: (s2 * np.exp(s1 * t) - s1 * np.exp(s2 * t)) / (s2 - s1)
+    crossing = lambda level: brentq(lambda t: shape(t) - level, 0.0, 20.0)
+    response = step_response(cond, math.radians(0.5), (1, 0, 0), duration=4.0, dt=2.5e-4)
+    assert response.rise_time == pytest.approx(crossing(0.1) - crossing(0.9), abs=1e-3)
+    assert response.settling_time == pytest.approx(crossing(0.02), abs=1e-3)
+    assert response.overshoot == 0.0
+    assert response.peak_torque == pytest.approx(kd * kp * math.radians(0.5), rel=1e-3)
+    weak = Conditions(cond.system, paper_controller("K1", reading="reordered"), paper_barrier())
+    assert math.isnan(step_response(weak, math.radians(0.5), duration=0.05, dt=1e-3).settling_time)

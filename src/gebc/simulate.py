@@ -302,11 +302,12 @@ def batch_key(*parts: Any) -> str:
 
 def simulate_batch(conditions: Conditions, R0: np.ndarray, W0: np.ndarray, settings: SimulationSettings, *,
                    filter: AttitudeFilter | None = None, region: CertifiedRegion | None = None, starts: str = "given",
-                   seed_offset: int = 0, tau_max: np.ndarray | None = None) -> SimulationResult:
+                   seed_offset: int = 0, tau_max: np.ndarray | None = None, monitor: bool = True) -> SimulationResult:
     """Integrate the runs (R0[i], W0[i]) for ``settings.duration`` and summarise them.
 
     Without a filter the nominal torque is clipped to ``tau_max`` (the actuators' limits), so a
-    filtered and an unfiltered batch fly the same vehicle."""
+    filtered and an unfiltered batch fly the same vehicle. ``monitor=False`` skips evaluating the
+    nominal law's worst-case y2 at every step (``min_y2_*`` stay +inf)."""
     import time
 
     dt = step_size(conditions, settings)
@@ -332,12 +333,13 @@ def simulate_batch(conditions: Conditions, R0: np.ndarray, W0: np.ndarray, setti
         speed = np.linalg.norm(W, axis=1)
         B = D - (1.0 - np.cos(theta))
         inside = region.contains(theta, speed) if region is not None else np.ones(n, bool)
-        ctrl = conditions.controller
-        tau_nom = loop.body.torque(ctrl(R, W), ctrl.output)
-        a, b = loop.constraint(R, W)
-        y2_nominal = a + np.einsum("ij,ij->i", b, tau_nom)
-        np.minimum(sm.min_y2_nominal, y2_nominal, out=sm.min_y2_nominal)
-        np.minimum(sm.min_y2_inside, np.where(inside, y2_nominal, np.inf), out=sm.min_y2_inside)
+        if monitor:
+            ctrl = conditions.controller
+            tau_nom = loop.body.torque(ctrl(R, W), ctrl.output)
+            a, b = loop.constraint(R, W)
+            y2_nominal = a + np.einsum("ij,ij->i", b, tau_nom)
+            np.minimum(sm.min_y2_nominal, y2_nominal, out=sm.min_y2_nominal)
+            np.minimum(sm.min_y2_inside, np.where(inside, y2_nominal, np.inf), out=sm.min_y2_inside)
         np.minimum(sm.min_B, B, out=sm.min_B)
         if k == 0:
             sm.start_y1[:] = -np.sin(theta) * np.einsum("ij,ij->i", xi, W) + conditions.barrier.mu1 * B
@@ -499,3 +501,46 @@ def monte_carlo(conditions_by_controller: dict[str, Conditions], regions: dict[s
 
 def _slug(name: str) -> str:
     return "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in name)
+
+
+# --- closed-loop performance: the nominal step response ----------------------------------------
+
+@dataclass(frozen=True)
+class StepResponse:
+    """Regulation from ``theta0`` about ``axis`` at rest, no disturbance, no filter.
+
+    ``rise_time``: from 90 % to 10 % of the initial error; ``settling_time``: after it the error
+    stays within ``tolerance`` of ``theta0``; ``overshoot``: largest swing through the reference,
+    as a fraction of ``theta0`` (the signed angle along ``axis``); NaN where not reached within
+    the duration. Peak body rate (rad/s) and peak torque (N m).
+    """
+
+    theta0: float
+    axis: tuple[float, float, float]
+    rise_time: float
+    settling_time: float
+    overshoot: float
+    peak_rate: float
+    peak_torque: float
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def step_response(conditions: Conditions, theta0: float = math.radians(20.0), axis: Sequence[float] = (1.0, 0.0, 0.0), *,
+                  duration: float = 5.0, tolerance: float = 0.02, dt: float | None = None) -> StepResponse:
+    """The nominal step response of ``conditions.controller`` (same integrator as the study)."""
+    start = InitialState(theta0, tuple(axis), (0.0, 0.0, 0.0))
+    R0, W0 = explicit_starts([start])
+    if dt is None:  # 4th order at dt * rate <= 0.5 resolves a step response well (times to dt)
+        dt = min(2e-3, 0.5 / max(fastest_rate(conditions), 1e-9))
+    run = simulate_batch(conditions, R0, W0, SimulationSettings(duration=duration, dt=dt, disturbance="none", keep=1), monitor=False)
+    tr = run.trajectories
+    theta, t = tr.theta[0], tr.t
+    signed = tr.rotation[0] @ np.asarray(start.axis)
+    below = lambda level: t[np.argmax(theta <= level)] if np.any(theta <= level) else math.nan
+    outside = np.flatnonzero(theta > tolerance * theta0)
+    settled = math.nan if len(outside) and outside[-1] == len(t) - 1 else (t[outside[-1] + 1] if len(outside) else 0.0)
+    return StepResponse(theta0, start.axis, float(below(0.1 * theta0) - below(0.9 * theta0)), float(settled),
+                        float(max(0.0, -signed.min()) / theta0), float(np.linalg.norm(tr.omega[0], axis=-1).max()),
+                        float(np.linalg.norm(tr.tau[0, :-1], axis=-1).max()))
