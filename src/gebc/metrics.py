@@ -1,0 +1,69 @@
+"""Envelope metrics: the numbers a controller designer compares (certified area, V at given
+attitudes, the weakest slice, where the forward-invariance cap binds, the share of the cap used).
+
+All are computed from a :class:`~gebc.results.ControllerEnvelope` (its slices and clipped
+values), so they apply to saved envelopes as well as fresh ones.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any, Sequence
+
+import numpy as np
+
+#: Attitudes (deg) at which :func:`envelope_metrics` reports V by default (the README's table).
+DEFAULT_ATTITUDES_DEG: tuple[float, ...] = (5.0, 20.0, 35.0)
+
+
+@dataclass(frozen=True)
+class EnvelopeMetrics:
+    """``area``: integral of the certified staircase V(theta) over theta (rad^2/s);
+    ``cap_area``: the same under the slices' caps (rigorous lower ends, clipped at v_max);
+    ``cap_ratio`` = area / cap_area; ``min_value``: smallest V over ``[theta_lo, theta_hi]``;
+    ``cap_binds_from_deg``: the attitude from which every slice is cap-limited (None if the cap
+    never binds up to the last slice); ``values``: V at ``attitudes_deg``."""
+
+    area: float
+    cap_area: float
+    cap_ratio: float
+    min_value: float
+    theta_lo: float
+    theta_hi: float
+    cap_binds_from_deg: float | None
+    attitudes_deg: tuple[float, ...]
+    values: tuple[float, ...]
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def certified_value(envelope: Any, theta: float | np.ndarray) -> np.ndarray:
+    """V at ``theta`` (rad): the value of the slice holding it (a slice edge counts to the slice
+    below it, whose proof covers it); 0 beyond the last slice."""
+    edges, values = envelope.theta_edges, envelope.values
+    theta = np.asarray(theta, dtype=float)
+    index = np.clip(np.searchsorted(edges, theta, side="left") - 1, 0, len(values) - 1)
+    return np.where((theta >= edges[0]) & (theta <= edges[-1]), values[index], 0.0)
+
+
+def envelope_metrics(envelope: Any, *, attitudes_deg: Sequence[float] = DEFAULT_ATTITUDES_DEG, v_max: float = math.inf,
+                     theta_range: tuple[float, float] | None = None) -> EnvelopeMetrics:
+    """The metrics of one controller's envelope (``theta_range`` in rad; default all slices)."""
+    edges, values = envelope.theta_edges, envelope.values
+    widths = np.diff(edges)
+    caps = np.minimum(np.array([s.cap for s in envelope.slices], dtype=float), v_max)
+    area = float(widths @ values)
+    cap_area = float(widths @ caps)
+    lo, hi = theta_range if theta_range is not None else (float(edges[0]), float(edges[-1]))
+    inside = (edges[1:] > lo) & (edges[:-1] < hi)
+    limits = [s.limit for s in envelope.slices]
+    binds = None
+    for n in range(len(limits) - 1, -1, -1):  # the longest cap-limited tail
+        if limits[n] != "cap":
+            break
+        binds = math.degrees(float(edges[n]))
+    return EnvelopeMetrics(area, cap_area, area / cap_area if cap_area > 0 else math.nan,
+                           float(values[inside].min()) if inside.any() else math.nan, lo, hi, binds, tuple(float(a) for a in attitudes_deg),
+                           tuple(float(v) for v in certified_value(envelope, np.radians(attitudes_deg))))
