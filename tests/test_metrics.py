@@ -21,12 +21,12 @@ def small_envelope(limits=("y2", "y2", "cap")) -> ControllerEnvelope:
 
 
 def test_metrics_by_hand():
-    m = envelope_metrics(small_envelope(), attitudes_deg=(5.0, 17.0, 30.0), v_max=10.0,
+    m = envelope_metrics(small_envelope(), attitudes_deg=(5.0, 8.0, 17.0, 30.0), v_max=10.0,
                          theta_range=(0.15, 0.3))
     assert m.area == pytest.approx(0.1 * (2.0 + 1.5 + 0.5))
     assert m.cap_area == pytest.approx(0.1 * (10.0 + 3.0 + 0.5))           # the first cap clipped at v_max
     assert m.cap_ratio == pytest.approx(0.4 / 1.35)
-    assert m.values == pytest.approx((2.0, 1.5, 0.0))                     # beyond the last slice: 0
+    assert m.values == pytest.approx((2.0, 1.5, 0.5, 0.0))                # beyond the last slice: 0
     assert float(certified_value(small_envelope(), 0.1)) == 2.0           # an edge counts to the slice below (its proof covers it)
     assert m.min_value == 0.5 and m.cap_binds_from_deg == pytest.approx(math.degrees(0.2))
     assert envelope_metrics(small_envelope(("y2", "cap", "y2"))).cap_binds_from_deg is None
