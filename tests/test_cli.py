@@ -44,6 +44,26 @@ def test_envelope_and_plot(tmp_path):
     assert r.exit_code == 0 and (tmp_path / "again.png").exists()
 
 
+def test_envelope_full_brackets(tmp_path):
+    import json
+
+    scenario = tmp_path / "s.toml"
+    scenario.write_text(open(REORDERED).read().replace("slices = 40", "slices = 2\ntheta_max = 0.5").replace("delta = 1e-3", "delta = 0.01"))
+    runs = {}
+    for name, flags in (("early", []), ("full", ["--full-brackets"])):
+        r = runner.invoke(app, ["envelope", str(scenario), "--out", str(tmp_path / name), "--no-plot", "--no-progress", "--jobs", "1", *flags])
+        assert r.exit_code == 0, r.output
+        runs[name] = json.loads((tmp_path / name / "envelope.json").read_text())
+    assert runs["early"]["settings"]["clip_early"] is True and runs["full"]["settings"]["clip_early"] is False
+    limits = {k: [s["limit"] for c in v["controllers"] for s in c["slices"]] for k, v in runs.items()}
+    assert "clip" in limits["early"] and "clip" not in limits["full"]
+    values = {k: [s["value"] for c in v["controllers"] for s in c["slices"]] for k, v in runs.items()}
+    assert values["early"] == values["full"]
+    # a directory of clip slices is not continued as full brackets
+    r = runner.invoke(app, ["envelope", str(scenario), "--out", str(tmp_path / "early"), "--no-plot", "--no-progress", "--full-brackets"])
+    assert r.exit_code == 2 and "different scenario" in r.output
+
+
 def test_algorithm1_dumps_every_query(tmp_path):
     scenario = tmp_path / "s.toml"
     text = open(REORDERED).read().replace("slices = 40", "slices = 1\ntheta_max = 0.05").replace('name = "direct"', 'name = "paper"').replace("delta = 1e-3", "delta = 0.5")

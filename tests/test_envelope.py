@@ -1,5 +1,6 @@
 """Envelopes: Algorithm 1 and the direct bracket agree, certified values survive an independent
-falsifier, the theta -> 0 limit, resume after a kill, results on disk and plots."""
+falsifier, the theta -> 0 limit, resume after a kill, results on disk and plots; early clip gives
+the full brackets' clipped values and every slice it decides by the clip is proven."""
 
 import glob
 import json
@@ -19,6 +20,7 @@ from gebc.conditions import STATE_SYMBOLS, Conditions
 from gebc.config import load_scenario
 from gebc.controllers import GeometricPD, paper_controller
 from gebc.envelope import EnvelopeSettings, compute_envelope
+from gebc.prover import Region, Status, prove
 from gebc.evaluators import FLOATS, Program
 from gebc.model import AttitudeSystem, Uncertainty
 from gebc.results import EnvelopeResult
@@ -39,14 +41,26 @@ def small_runs():
     return settings, direct, paper
 
 
-def test_algorithm1_agrees_with_direct(small_runs):
+@pytest.fixture(scope="module")
+def full_run(small_runs):
+    settings = small_runs[0]
+    return compute_envelope(SYSTEM, BARRIER, [K1, K2A], replace(settings, clip_early=False), progress=False)
+
+
+def test_algorithm1_agrees_with_direct(small_runs, full_run):
     settings, direct, paper = small_runs
     d = settings.delta
     for name in ("K1", "K2acc"):
-        for sd, sp_ in zip(direct[name].slices, paper[name].slices):
+        for sd, sp_, sf in zip(direct[name].slices, paper[name].slices, full_run[name].slices):
+            # a proven v_lo never exceeds a proven counterexample of the same slice, whoever found them
+            for proven in (sd, sp_, sf):
+                assert all(proven.v_lo <= other.v_hi for other in (sd, sp_, sf) if other.v_hi is not None), (name, proven)
+            if "clip" in (sd.limit, sp_.limit):
+                continue  # a clip slice proves its target, not its own limit: no bracket to compare
             upper = sd.v_hi if sd.v_hi is not None else sd.v_lo
             assert sd.v_lo - d - 1e-12 <= sp_.v_lo <= upper + 1e-12, (name, sd, sp_)
             assert sd.v_hi is None or sd.v_hi - sd.v_lo <= d
+        assert np.all(np.abs(direct[name].values - paper[name].values) <= d + 1e-12)
         # the monotone clip and the cap hold in both
         for env in (direct[name], paper[name]):
             values = env.values
@@ -113,6 +127,43 @@ def test_upper_brackets_have_proven_witnesses(small_runs):
                 xi = [mpmath.mpf(v) for v in w["xi"]]
                 n = mpmath.sqrt(sum(v * v for v in xi))
                 assert f(mpmath.mpf(w["theta"]), *[v / n for v in xi], *[mpmath.mpf(v) for v in w["omega"]]) < 0
+
+
+def test_early_clip_equals_full_brackets_after_the_clip(small_runs, full_run):
+    _, direct, _ = small_runs
+    assert direct.settings["clip_early"] and not full_run.settings["clip_early"]
+    for name in ("K1", "K2acc"):
+        early, full = direct[name], full_run[name]
+        assert np.array_equal(early.values, full.values), name  # the same, not only within delta
+        for se, sf in zip(early.slices, full.slices):
+            assert sf.limit != "clip" and sf.target is None
+            if se.limit == "clip":
+                assert se.v_hi is None and se.v_lo == se.target and se.value < se.v_lo
+                assert sf.v_lo >= se.value  # the full bracket would have been clipped to the same value
+            else:  # no target, or one refuted: the very bracket of the full run
+                assert (se.v_lo, se.v_hi, se.limit) == (sf.v_lo, sf.v_hi, sf.limit), (name, se, sf)
+    k1 = direct["K1"].slices
+    assert [s.limit for s in k1].count("clip") >= 1 and any(s.target is not None and s.limit != "clip" for s in k1)
+    assert direct["K1"].boxes < full_run["K1"].boxes
+
+
+def test_clipped_slices_are_proven(small_runs):
+    # re-prove, with prove() rather than the bracket, every region a slice decided by the clip claims
+    _, direct, paper = small_runs
+    checked = 0
+    for result in (direct, paper):
+        for ctrl in (K1, K2A):
+            conditions = Conditions(SYSTEM, ctrl, BARRIER)
+            for s in result[ctrl.name].slices:
+                if s.limit != "clip":
+                    continue
+                region = Region(s.theta_lo, s.theta_hi, 0.0, s.v_lo)
+                for condition in ("y2", "y1", "B"):
+                    proof = prove(conditions, region, condition=condition, keep_leaves=False)
+                    assert proof.status is Status.VERIFIED, (result.settings["algorithm"], ctrl.name, s, str(proof))
+                assert s.value <= s.v_lo <= s.cap
+                checked += 1
+    assert checked >= 2
 
 
 @pytest.mark.parametrize("controller", [K1, K2A, GeometricPD(0.005, 0.02, J=PAPER_J)], ids=["K1", "K2acc", "geometric"])
@@ -193,7 +244,51 @@ def test_resume_refuses_a_different_scenario(tmp_path):
 
 
 def test_parallel_equals_serial():
-    settings = EnvelopeSettings(slices=4, delta=0.01, theta_max=0.3)
+    # one controller, two workers: slices start before their predecessors finish (older targets)
+    settings = EnvelopeSettings(slices=4, delta=0.01, theta_max=0.5)
     serial = compute_envelope(SYSTEM, BARRIER, [K1], settings, progress=False)
     parallel = compute_envelope(SYSTEM, BARRIER, [K1], settings, progress=False, jobs=2)
     assert np.array_equal(serial["K1"].values, parallel["K1"].values)
+    full = compute_envelope(SYSTEM, BARRIER, [K1], replace(settings, clip_early=False), progress=False, jobs=2)
+    assert np.array_equal(serial["K1"].values, full["K1"].values)
+    assert "clip" in [s.limit for s in serial["K1"].slices]
+
+
+def _drop(directory, names):
+    for name in names:
+        (directory / "slices" / name).unlink()
+    for f in ("envelope.json", "envelope.csv"):
+        (directory / f).unlink()
+
+
+def test_resume_with_early_clip_loses_no_finished_slice(tmp_path):
+    import shutil
+
+    sc = load_scenario(os.path.join(EXAMPLES, "paper-gains-reordered.toml"))
+    k1 = sc.controllers[:1]
+    settings = EnvelopeSettings(slices=6, delta=0.01, theta_max=0.5)
+    ref = compute_envelope(sc.system, sc.barrier, k1, settings, out_dir=tmp_path / "ref", progress=False)
+    limits = [s.limit for s in ref["K1"].slices]
+    assert limits.count("clip") >= 2, limits
+    # as a kill leaves it: slices finished out of order (4 before 3), the rest lost
+    run = tmp_path / "run"
+    shutil.copytree(tmp_path / "ref", run)
+    _drop(run, ["K1-0003.json", "K1-0005.json", "K1-0006.json"])
+    kept = {p.name: (p.stat().st_mtime_ns, p.read_text()) for p in (run / "slices").glob("*.json")}
+    got = compute_envelope(sc.system, sc.barrier, k1, settings, out_dir=run, progress=False)
+    assert {p: ((run / "slices" / p).stat().st_mtime_ns, (run / "slices" / p).read_text()) for p in kept} == kept, "finished slices were recomputed"
+    key = lambda r: [(s.index, s.v_lo, s.v_hi, s.limit, s.target, s.value) for s in r["K1"].slices]
+    assert key(got) == key(ref)
+    # clip slices hold no raw bracket: a --full-brackets run refuses them ...
+    with pytest.raises(ValueError, match="different scenario"):
+        compute_envelope(sc.system, sc.barrier, k1, replace(settings, clip_early=False), out_dir=run, progress=False)
+    # ... while full brackets, also those of a gebc from before early clip, are continued with early clip
+    full = tmp_path / "full"
+    compute_envelope(sc.system, sc.barrier, k1, replace(settings, clip_early=False), out_dir=full, progress=False)
+    stamp = json.loads((full / "run.json").read_text())
+    del stamp["settings"]["clip_early"]
+    (full / "run.json").write_text(json.dumps(stamp))
+    _drop(full, ["K1-0004.json", "K1-0005.json", "K1-0006.json"])
+    continued = compute_envelope(sc.system, sc.barrier, k1, settings, out_dir=full, progress=False)
+    assert np.array_equal(continued["K1"].values, ref["K1"].values)
+    assert "clip" in [s.limit for s in continued["K1"].slices][3:]

@@ -2,9 +2,29 @@
 
 A slice is theta in [theta_{n-1}, theta_n] with theta_n = n/N theta_max. Its envelope value is the
 largest V, within delta, such that every state of the slice with |Omega| <= V satisfies the
-conditions of Theorem 1: B >= 0, y1 >= 0 (the forward-invariance cap) and y2 >= 0. Slices are
-decided independently (so in parallel and resumably); the paper's monotone clip
-V_n <= V_{n-1} is applied afterwards.
+conditions of Theorem 1: B >= 0, y1 >= 0 (the forward-invariance cap) and y2 >= 0. The paper's
+monotone clip V_n = min(V_n, V_{n-1}) is applied at the end.
+
+Early clip (``EnvelopeSettings.clip_early``, the default). Precision above the clipped value is
+thrown away by the clip, so a slice whose controller's earlier slices are finished first tries
+to prove only the target ``P + delta``, where P (``clip_value``) is the smallest proven v_lo
+among those finished predecessors (P >= V_{n-1}). If that single proof succeeds the slice is
+done (limit ``clip``, v_lo = target) and the clip gives it the value V_{n-1}; otherwise (a
+counterexample below the target, or no proof within the budget) the slice is bracketed below
+its cap exactly as with ``clip_early=False``. The clipped values are the same as the full
+brackets' for every schedule: a full bracket ends with v_lo >= min(own limit, cap) - delta, so
+when the target is proven it ends at or above P >= V_{n-1} and the clip gives V_{n-1} too (the
+only exception: a full bracket that would have run out of budget or stalled on boxes narrower
+than ``box_width``, where early clip's value is the larger one, and still proven). The + delta
+is what makes the values independent of which predecessors had finished when a slice started:
+with V_{n-1} itself as the target the values would agree only within delta.
+
+Slices are still independent tasks (any number of processes, a Dask cluster, resume): slices
+are handed out per controller in theta order, the next slice of the controller with the fewest
+running slices first, each with the P known at that moment. With at least as many controllers
+as workers every slice sees all its predecessors; otherwise some start with an older, higher P
+(a weaker target, more work, the same values). Raw records of clip slices (v_lo = target,
+boxes) can therefore depend on the schedule; the envelope does not.
 """
 
 from __future__ import annotations
@@ -26,7 +46,7 @@ from .evaluators import Program
 from .intervals import Interval
 from .controllers import Controller
 from .model import AttitudeSystem, Barrier, finite_number
-from .parallel import run_tasks
+from .parallel import run_dynamic
 from .prover import CompiledCondition, Region, Status, Witness, compile_condition, prove, split, split_axis
 from .results import ControllerEnvelope, EnvelopeResult, SliceResult, atomic_write
 
@@ -42,7 +62,10 @@ class EnvelopeSettings:
     ``theta_max``: physical attitude limit (default: the safe-set boundary acos(1 - D));
     ``v_max``: physical rate limit (rad/s); ``grid``: Proposition 2 decomposition of each
     Algorithm 1 query into (theta pieces, |Omega| pieces); ``max_boxes``: budget per query or
-    per slice; ``box_width``: boxes narrower than this are not split further.
+    per slice (the early clip's target proof has its own); ``box_width``: boxes narrower than
+    this are not split further; ``clip_early``: prove only what the monotone clip keeps (see
+    the module docstring; the same clipped values), ``False``: bracket every slice's own limit
+    (the raw per-slice limits, ``gebc envelope --full-brackets``).
     """
 
     slices: int = 40
@@ -55,6 +78,7 @@ class EnvelopeSettings:
     box_width: float = 1e-7
     backend: str = "gebc"
     dump_queries: str | None = None
+    clip_early: bool = True
 
     def __post_init__(self) -> None:
         if not isinstance(self.slices, int) or isinstance(self.slices, bool) or self.slices < 1:
@@ -76,6 +100,8 @@ class EnvelopeSettings:
         finite_number(self.box_width, "algorithm.box_width", positive=True)
         if self.backend not in BACKENDS:
             raise InputError("algorithm.backend", f"unknown backend {self.backend!r}", f"choose one of {list(BACKENDS)}")
+        if not isinstance(self.clip_early, bool):
+            raise InputError("algorithm.clip_early", f"must be true or false, got {self.clip_early!r}")
         if self.backend != "gebc" and self.algorithm != "paper":
             raise InputError("algorithm.backend", f"backend {self.backend!r} decides single queries", "use it with algorithm 'paper' (Algorithm 1); the direct envelope is gebc's own")
 
@@ -114,14 +140,19 @@ def barrier_holds(barrier: Barrier, theta_hi: float) -> bool:
     return bool(value.lo >= 0)
 
 
-def bracket_slice(cond: CompiledCondition, theta_lo: float, theta_hi: float, v_top: float, delta: float, *, max_boxes: int = 2_000_000, box_width: float = 1e-7, batch_size: int = 4096) -> tuple[float, float | None, int, Witness | None]:
+def bracket_slice(cond: CompiledCondition, theta_lo: float, theta_hi: float, v_top: float, delta: float, *, max_boxes: int = 2_000_000, box_width: float = 1e-7, batch_size: int = 4096,
+                  exact: bool = False) -> tuple[float, float | None, int, Witness | None]:
     """Direct envelope of one slice: one branch and bound over boxes keyed by a rigorous lower
     bound of their first failing |Omega|, always refining the boxes with the smallest key.
 
     Returns ``(v_lo, v_hi, boxes, witness)``: every state of the slice with |Omega| <= v_lo
     satisfies the condition; the witness (at |Omega| = v_hi) violates it; v_hi - v_lo <= delta
     unless the budget ran out. ``v_hi`` is None when nothing fails below ``v_top`` (then
-    v_lo = v_top).
+    v_lo >= v_top - delta).
+
+    ``exact=True`` (the early clip's target proof): prove |Omega| <= v_top itself. It does not
+    stop within delta of v_top, only when every box is proven up to v_top (then v_lo = v_top),
+    at the first counterexample below v_top (returned as v_hi), or when the budget runs out.
     """
     lo, hi = cond.initial_boxes(Region(theta_lo, theta_hi, 0.0, v_top))
     key = np.zeros(len(lo))
@@ -131,7 +162,7 @@ def bracket_slice(cond: CompiledCondition, theta_lo: float, theta_hi: float, v_t
     while True:
         ceiling = min(v_hi, v_top)
         v_lo = min(float(key.min()) if len(key) else ceiling, stuck, ceiling)
-        if ceiling - v_lo <= delta or not len(key) or boxes >= max_boxes:
+        if (v_hi < v_top if exact else ceiling - v_lo <= delta) or not len(key) or boxes >= max_boxes:
             break
         if len(key) > batch_size:
             take = np.argpartition(key, batch_size - 1)[:batch_size]
@@ -166,8 +197,19 @@ def bracket_slice(cond: CompiledCondition, theta_lo: float, theta_hi: float, v_t
     return v_lo, (None if math.isinf(v_hi) else v_hi), boxes, witness
 
 
-def decide_slice(conditions: Conditions, rc: CompiledCondition, settings: EnvelopeSettings, index: int) -> SliceResult:
-    """Decide slice ``index`` (1-based) with the configured algorithm; raw values, no clip."""
+#: the early clip's target is P + delta * TARGET_MARGIN: the margin covers the rounding of the
+#: bracket's own stopping test (ceiling - v_lo <= delta in floats)
+TARGET_MARGIN = 1 + 1e-6
+
+
+def decide_slice(conditions: Conditions, rc: CompiledCondition, settings: EnvelopeSettings, index: int, clip_value: float | None = None) -> SliceResult:
+    """Decide slice ``index`` (1-based) with the configured algorithm; raw values, no clip.
+
+    ``clip_value`` (early clip): an upper bound P of the clipped value V_{n-1} of the slice
+    before, the smallest proven v_lo among finished predecessors. The slice first tries to prove
+    only ``P + delta`` (one branch and bound, or one Algorithm 1 query); proven: limit ``clip``.
+    Refuted or undecided: the full decision below the cap, as without ``clip_value``.
+    """
     edges = settings.slice_edges(conditions.barrier)
     a, b = float(edges[index - 1]), float(edges[index])
     start = time.perf_counter()
@@ -175,20 +217,36 @@ def decide_slice(conditions: Conditions, rc: CompiledCondition, settings: Envelo
     if not barrier_holds(conditions.barrier, b):
         return SliceResult(index, a, b, 0.0, 0.0, cap_lo, "barrier", 0, time.perf_counter() - start)
     v_top = min(settings.v_max, cap_lo)
+    target = None if clip_value is None else clip_value + settings.delta * TARGET_MARGIN
+    if target is not None and not target < v_top:
+        target = None  # nothing to gain: the bracket below the cap ends within delta of it anyway
+    boxes = queries = inconclusive = 0
+    if target is not None:
+        if settings.algorithm == "direct":
+            reached, _, boxes, _ = bracket_slice(rc, a, b, target, settings.delta, max_boxes=settings.max_boxes, box_width=settings.box_width, exact=True)
+            done = reached >= target  # every box proven up to the target, no counterexample below it
+        else:
+            proof, boxes = check_region(conditions, rc, Region(a, b, 0.0, target), settings)
+            done = proof.status is Status.VERIFIED
+            inconclusive = int(proof.status is Status.INCONCLUSIVE)
+        queries = 1
+        if done:
+            return SliceResult(index, a, b, target, None, cap_lo, "clip", boxes, time.perf_counter() - start, queries, 0, None, target=target)
     if settings.algorithm == "direct":
-        v_lo, v_hi, boxes, witness = bracket_slice(rc, a, b, v_top, settings.delta, max_boxes=settings.max_boxes, box_width=settings.box_width)
-        queries, inconclusive = 1, 0
+        v_lo, v_hi, n, witness = bracket_slice(rc, a, b, v_top, settings.delta, max_boxes=settings.max_boxes, box_width=settings.box_width)
+        q, unsure = 1, 0
     else:
-        v_lo, v_hi, boxes, witness, queries, inconclusive = bisect_slice(conditions, rc, a, b, v_top, settings)
+        v_lo, v_hi, n, witness, q, unsure = bisect_slice(conditions, rc, a, b, v_top, settings)
+    boxes, queries, inconclusive = boxes + n, queries + q, inconclusive + unsure
     if v_hi is None and v_top - v_lo <= settings.delta * (1 + 1e-9):
         # nothing fails below the cap (or v_max) by more than delta: that limit binds
         limit = "cap" if cap_lo <= settings.v_max else "v_max"
     elif settings.algorithm == "paper":
-        limit = "y2" if inconclusive == 0 else "inconclusive"
+        limit = "y2" if unsure == 0 else "inconclusive"
     else:
         limit = "y2" if v_hi is not None and v_hi - v_lo <= settings.delta * (1 + 1e-9) else "budget"
     return SliceResult(index, a, b, float(v_lo), v_hi, cap_lo, limit, boxes, time.perf_counter() - start, queries, inconclusive,
-                       witness.as_dict() if witness is not None else None)
+                       witness.as_dict() if witness is not None else None, target=target)
 
 
 def check_region(conditions: Conditions, rc: CompiledCondition, region: Region, settings: EnvelopeSettings):
@@ -278,9 +336,38 @@ class EnvelopeJob:
 _JOBS: dict[str, EnvelopeJob] = {}
 
 
-def _slice_task(name: str, index: int, job: EnvelopeJob | None = None) -> SliceResult:
+def _slice_task(name: str, index: int, clip_value: float | None = None, job: EnvelopeJob | None = None) -> SliceResult:
     job = job if job is not None else _JOBS[name]
-    return decide_slice(job.conditions, job.compiled, job.settings, index)
+    return decide_slice(job.conditions, job.compiled, job.settings, index, clip_value)
+
+
+class SliceQueue:
+    """Hands out the slices still to decide, per controller in theta order: the next slice of the
+    controller with the fewest running slices (ties: the first controller), with its
+    ``clip_value`` -- the smallest proven v_lo among that controller's finished slices before it
+    (``None`` when there is none, or without early clip)."""
+
+    def __init__(self, names: Sequence[str], slices: int, done: dict[tuple[str, int], SliceResult], clip_early: bool):
+        self.names, self.done, self.clip_early = list(names), done, clip_early
+        self.todo = {name: [n for n in range(1, slices + 1) if (name, n) not in done] for name in self.names}
+        self.running = dict.fromkeys(self.names, 0)
+
+    def next(self) -> tuple[str, int, float | None] | None:
+        waiting = [name for name in self.names if self.todo[name]]
+        if not waiting:
+            return None
+        name = min(waiting, key=lambda nm: self.running[nm])
+        index = self.todo[name].pop(0)
+        self.running[name] += 1
+        clip_value = None
+        if self.clip_early:
+            known = [self.done[(name, k)].v_lo for k in range(1, index) if (name, k) in self.done]
+            clip_value = min(known, default=None)
+        return name, index, clip_value
+
+    def finished(self, name: str, result: SliceResult) -> None:
+        self.running[name] -= 1
+        self.done[(name, result.index)] = result
 
 
 def compute_envelope(
@@ -310,13 +397,19 @@ def compute_envelope(
     fingerprint = json.dumps({"scenario": scenario, "settings": settings.as_dict(), "controllers": [(c.name, c.output, c.parameters) for c in controllers],
                               "system": [system.J, system.uncertainty.kind, system.uncertainty.values],
                               "barrier": [barrier.D, barrier.lambda1, barrier.lambda2, barrier.cap_mu1]}, sort_keys=True, default=str)
+    # slices of a directory written without early clip (or by a gebc before it) are full
+    # brackets, valid under early clip too: such a directory is continued, the other way refused
+    full_fingerprint = json.dumps(dict(json.loads(fingerprint), settings={**settings.as_dict(), "clip_early": False}), sort_keys=True, default=str)
+    legacy_settings = {k: v for k, v in settings.as_dict().items() if k != "clip_early"}
+    legacy_fingerprint = json.dumps(dict(json.loads(fingerprint), settings=legacy_settings), sort_keys=True, default=str)
     done: dict[tuple[str, int], SliceResult] = {}
     slice_dir = None
     if out_dir is not None:
         slice_dir = Path(out_dir) / "slices"
         slice_dir.mkdir(parents=True, exist_ok=True)
         stamp = Path(out_dir) / "run.json"
-        if stamp.exists() and stamp.read_text() != fingerprint:
+        continuable = {_canonical(f) for f in [fingerprint] + ([full_fingerprint, legacy_fingerprint] if settings.clip_early else [])}
+        if stamp.exists() and _canonical(stamp.read_text()) not in continuable:
             raise InputError("out", f"{out_dir} holds slices of a different scenario or settings", "choose another --out directory or delete it")
         atomic_write(stamp, fingerprint)
         for f in slice_dir.glob("*.json"):
@@ -326,14 +419,13 @@ def compute_envelope(
     start = time.perf_counter()
     for c in controllers:
         _JOBS[c.name] = EnvelopeJob(Conditions(system, c, barrier), settings)
-    todo = [(c.name, n) for c in controllers for n in range(1, settings.slices + 1) if (c.name, n) not in done]
-    if scheduler is not None:
-        todo = [(name, n, _JOBS[name]) for name, n in todo]
+    queue = SliceQueue(names, settings.slices, done, settings.clip_early)
+    next_task = queue.next if scheduler is None else lambda: (None if (t := queue.next()) is None else (*t, _JOBS[t[0]]))
     bar = tqdm(total=len(names) * settings.slices, initial=len(done), desc="slices", unit="slice", disable=not progress)
     try:
-        for args, result in run_tasks(_slice_task, todo, jobs=jobs, scheduler=scheduler):
+        for args, result in run_dynamic(_slice_task, next_task, jobs=jobs, scheduler=scheduler):
             name = args[0]
-            done[(name, result.index)] = result
+            queue.finished(name, result)
             if slice_dir is not None:
                 atomic_write(slice_dir / f"{_safe(name)}-{result.index:04d}.json", json.dumps({"controller": name, **result.as_dict()}))
             bar.update(1)
@@ -352,6 +444,15 @@ def compute_envelope(
     if out_dir is not None:
         result.save(out_dir)
     return result
+
+
+def _canonical(text: str) -> str:
+    """A stored fingerprint, re-serialized as :func:`compute_envelope` writes them (a file that
+    is not JSON compares unequal to every fingerprint)."""
+    try:
+        return json.dumps(json.loads(text), sort_keys=True, default=str)
+    except ValueError:
+        return text
 
 
 def _safe(name: str) -> str:

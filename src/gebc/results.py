@@ -40,10 +40,25 @@ def provenance() -> dict[str, Any]:
 class SliceResult:
     """One slice: the raw bracket [v_lo, v_hi] of the certifiable |Omega| and how it was decided.
 
-    ``v_lo`` is proven (all three conditions hold for |Omega| <= v_lo); ``v_hi`` is the |Omega|
-    of a proven counterexample (``None`` when none was found below the slice's limit);
-    ``limit`` says what bounds the slice: ``y2``, ``cap`` (forward invariance), ``v_max`` or
-    ``budget`` (the box budget ran out before the bracket reached delta).
+    ``v_lo`` is always proven on this slice (all three conditions hold for |Omega| <= v_lo);
+    ``v_hi`` is always the |Omega| of a proven counterexample on this slice (``None`` when none
+    was found below the slice's limit, or below its target). ``limit`` says what bounds the
+    slice: ``y2``, ``cap`` (forward invariance), ``v_max``, ``budget`` (the box budget ran out
+    before the bracket reached delta), ``barrier`` (B < 0 on the slice: nothing certified) or
+    ``clip``.
+
+    ``clip`` (early clip, the default): the slice was first asked to prove only its ``target``
+    -- the smallest proven v_lo among its controller's finished predecessors, plus delta -- and
+    proved it: ``v_lo = target``, ``v_hi = None``, and the slice's own limit lies somewhere
+    above v_lo, not bracketed (``clip_early=False`` brackets it). Its ``value`` is then its
+    predecessor's, exactly what a full bracket would have given: a full bracket ends within
+    delta of the slice's own limit, so at or above target - delta, at or above the
+    predecessor's value. A target that was refuted (or not proven within the budget) is kept in
+    ``target`` and the slice is bracketed below its cap as without early clip; ``target`` is
+    ``None`` when the slice had none (full brackets, the first slice, or predecessor + delta at
+    or above the slice's own cap or v_max). ``boxes`` and ``seconds`` include the target attempt.
+
+    ``value`` is the envelope after the monotone clip V_n = min(v_lo, V_{n-1}), V_0 = v_max.
     """
 
     index: int
@@ -59,6 +74,7 @@ class SliceResult:
     inconclusive: int = 0
     witness: dict | None = None
     value: float | None = None  # after the monotone clip, filled in by the envelope
+    target: float | None = None  # early clip: the |Omega| this slice was first asked to prove
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -127,8 +143,11 @@ class EnvelopeResult:
         lines.append("")
         for e in self.envelopes:
             limits = {k: sum(s.limit == k for s in e.slices) for k in sorted({s.limit for s in e.slices})}
-            worst = max((s.v_hi - s.v_lo) for s in e.slices if s.v_hi is not None) if any(s.v_hi is not None for s in e.slices) else 0.0
+            worst = max([s.v_hi - s.v_lo for s in e.slices if s.v_hi is not None and s.limit != "clip"], default=0.0)
             lines.append(f"{e.name}: {e.boxes} boxes, {e.seconds:.2f} s of work, slices limited by {limits}, widest bracket {worst:.2e}")
+        if any(s.limit == "clip" for e in self.envelopes for s in e.slices):
+            lines.append("clip: the slice proved its predecessor's value + delta and takes the predecessor's value; its own limit is higher and "
+                         "was not bracketed (widest bracket counts the other slices; gebc envelope --full-brackets brackets every slice)")
         return "\n".join(lines)
 
     def __str__(self) -> str:
@@ -148,11 +167,12 @@ class EnvelopeResult:
         atomic_write(js, json.dumps(self.as_dict(), indent=1))
         with open(cs.with_suffix(".csv.tmp"), "w", newline="") as f:
             w = csv.writer(f)
-            w.writerow(["controller", "slice", "theta_lo_rad", "theta_hi_rad", "theta_hi_deg", "v_lo", "v_hi", "cap", "envelope", "limit", "boxes", "seconds"])
+            w.writerow(["controller", "slice", "theta_lo_rad", "theta_hi_rad", "theta_hi_deg", "v_lo", "v_hi", "cap", "envelope", "limit", "boxes", "seconds", "target"])
             for e in self.envelopes:
                 for s in e.slices:
                     w.writerow([e.name, s.index, repr(s.theta_lo), repr(s.theta_hi), f"{math.degrees(s.theta_hi):.6f}", repr(s.v_lo),
-                                "" if s.v_hi is None else repr(s.v_hi), repr(s.cap), repr(s.value), s.limit, s.boxes, f"{s.seconds:.4f}"])
+                                "" if s.v_hi is None else repr(s.v_hi), repr(s.cap), repr(s.value), s.limit, s.boxes, f"{s.seconds:.4f}",
+                                "" if s.target is None else repr(s.target)])
         os.replace(cs.with_suffix(".csv.tmp"), cs)
         return js, cs
 
