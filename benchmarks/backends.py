@@ -48,7 +48,7 @@ def main() -> None:
                     r = decide(b, cond, region, timeout=args.timeout)
                     cells.append(f"{r.status} {r.seconds:7.3f}s")
                 except InputError as err:
-                    cells.append("n/a (" + ("not polynomial" if "polynomial" in str(err) else "error") + ")")
+                    cells.append("n/a (" + ("not polynomial" if "polynomial" in str(err) else "not installed" if "not installed" in str(err) else "error") + ")")
             print(f"{name:10} {label:40} " + " ".join(f"{c:>22}" for c in cells), flush=True)
 
 

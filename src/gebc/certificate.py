@@ -42,7 +42,13 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import sympy as sp
-from flint import arb, ctx
+
+try:
+    from flint import arb, ctx
+except ImportError as _err:  # python-flint is an extra: one clear error, not a traceback
+    from .optional import missing
+
+    raise missing("flint") from _err
 
 __all__ = ["CheckReport", "Failure", "check_certificate", "check_cover", "ArbProgram", "ball", "CERTIFICATE_FORMAT"]
 

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
 import sys
+import threading
 from pathlib import Path
 from typing import Optional
 
@@ -17,6 +20,68 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, help="Certified sa
 def _fail(err: Exception) -> None:
     typer.secho(f"error: {err}", fg=typer.colors.RED, err=True)
     raise typer.Exit(2)
+
+
+#: the optional dependency (gebc.optional) each independent backend needs
+_BACKEND_DEPENDENCY = {"z3": "z3", "codac": "codac", "dreal": "dreal"}
+
+
+def _require_backend(backend: str, field: str = "--backend") -> None:
+    """A known backend whose optional dependency is installed, or one clear error (before any work)."""
+    from .optional import missing, require
+
+    if backend == "gebc":
+        return
+    if backend not in _BACKEND_DEPENDENCY:
+        raise InputError(field, f"unknown backend {backend!r}", "choose gebc, z3, dreal or codac")
+    if backend == "dreal":  # dReal imports only with the system IBEX library: try it
+        from .backends.dreal import dreal_available
+
+        if not dreal_available():
+            raise missing("dreal", field)
+        return
+    require(_BACKEND_DEPENDENCY[backend], field)
+
+
+def _check_envelope_options(jobs: int, scheduler: str | None, settings) -> None:
+    """Every option of ``gebc envelope`` that the settings do not validate themselves, checked
+    before any work (no output directory, no resume, no progress bar on bad input)."""
+    from .optional import require
+
+    if scheduler is None and (isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1):
+        raise InputError("--jobs", f"must be a positive integer, got {jobs!r}", "give --jobs 1 or more (default: every core)")
+    if scheduler is not None:
+        require("dask", "--scheduler")
+    _require_backend(settings.backend)
+
+
+@contextlib.contextmanager
+def _workers_stop_on_interrupt():
+    """Ctrl-C (SIGINT) ends this process's worker processes at once, then raises
+    KeyboardInterrupt: a process pool would otherwise wait for every running slice to finish
+    before the interrupt gets through. Finished slices are on disk already (each is written as
+    it finishes, atomically), so a rerun resumes from them."""
+    import multiprocessing
+
+    def interrupt(signum, frame):
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not interrupt the cleanup
+        children = multiprocessing.active_children()
+        for p in children:
+            p.terminate()
+        for p in children:
+            p.join(1.0)
+            if p.is_alive():
+                p.kill()
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is not threading.main_thread():  # signals reach the main thread only
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 @app.command()
@@ -40,19 +105,28 @@ def envelope(
     from .config import load_scenario
     from .envelope import compute_envelope
 
+    out_dir = out or Path("out") / scenario.stem
     try:
         sc = load_scenario(scenario)
         changes = {k: v for k, v in {"algorithm": algorithm, "slices": slices, "delta": delta, "backend": backend,
                                      "dump_queries": None if dump_queries is None else str(dump_queries),
                                      "clip_early": False if full_brackets else None}.items() if v is not None}
         settings = replace(sc.settings, **changes) if changes else sc.settings
-        out_dir = out or Path("out") / scenario.stem
-        result = compute_envelope(sc.system, sc.barrier, sc.controllers, settings, out_dir=out_dir, jobs=jobs, scheduler=scheduler,
-                                  progress=progress, scenario={"name": sc.name, "path": str(scenario), **sc.source})
+        _check_envelope_options(jobs, scheduler, settings)
+        with _workers_stop_on_interrupt():
+            result = compute_envelope(sc.system, sc.barrier, sc.controllers, settings, out_dir=out_dir, jobs=jobs, scheduler=scheduler,
+                                      progress=progress, scenario={"name": sc.name, "path": str(scenario), **sc.source})
     except (GebcError, ValueError, OSError) as err:
         _fail(err)
         return
+    except KeyboardInterrupt:
+        kept = len(list((out_dir / "slices").glob("*.json"))) if (out_dir / "slices").is_dir() else 0
+        typer.secho(f"\ninterrupted: {kept} finished slices kept in {out_dir / 'slices'}; run the same command again to resume",
+                    fg=typer.colors.YELLOW, err=True)
+        raise typer.Exit(130) from None
     typer.echo(result.summary())
+    if sc.note:
+        typer.echo(f"\nnote: {sc.note}")
     if plot:
         result.plot(out_dir / "envelope")
     typer.echo(f"\nwrote {out_dir / 'envelope.json'}, {out_dir / 'envelope.csv'}" + (f", {out_dir / 'envelope.png'}, {out_dir / 'envelope.svg'}" if plot else ""))
@@ -82,6 +156,7 @@ def verify(
     from .results import save_certificate
 
     try:
+        _require_backend(backend)
         sc = load_scenario(scenario)
         region = Region(theta[0], theta[1], omega[0], omega[1])
         ctrls = [sc.controller(controller)] if controller else sc.controllers
@@ -226,9 +301,9 @@ def check_certificate_command(
     certificate: Path = typer.Argument(..., help="certificate JSON written by gebc verify --certificate"),
 ) -> None:
     """Re-check a certificate with python-flint's arb ball arithmetic (no code shared with the prover)."""
-    from .certificate import check_certificate
-
     try:
+        from .certificate import check_certificate  # needs python-flint (an extra)
+
         report = check_certificate(certificate)
     except (OSError, ValueError, KeyError) as err:
         _fail(err)

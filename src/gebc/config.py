@@ -24,7 +24,7 @@ class ConfigError(InputError):
     """A scenario file is invalid; the message starts with the file and the key."""
 
 
-_TOP = {"name", "description", "system", "barrier", "controllers", "algorithm", "simulation", "filter", "quadrotor"}
+_TOP = {"name", "description", "note", "system", "barrier", "controllers", "algorithm", "simulation", "filter", "quadrotor"}
 _SYSTEM = {"J", "uncertainty"}
 _UNCERTAINTY = {"kind", "bounds", "radius", "vector"}
 _BARRIER = {"D", "lambda1", "lambda2", "cap_mu1"}
@@ -52,6 +52,7 @@ class Scenario:
     simulation: SimulationSettings = field(default_factory=SimulationSettings)
     filter: FilterSettings = field(default_factory=FilterSettings)
     quadrotor: Any = None          # gebc.quadrotor.QuadrotorSetup of a [quadrotor] table
+    note: str | None = None        # printed by gebc envelope after its table (``note = "..."``)
 
     def controller(self, name: str) -> Controller:
         for c in self.controllers:
@@ -256,6 +257,11 @@ def scenario_from_dict(data: dict, path: str | None = None) -> Scenario:
     if len(set(names)) != len(names):
         raise InputError("controllers", f"controller names must be unique, got {names}", "set name = '...' on each")
     name = _string(t.get("name", Path(path).stem if path else "scenario"), "name")
+    if "description" in t:
+        _string(t["description"], "description")
+    note = _string(t["note"], "note").strip() if "note" in t else None
+    if note is not None and (not note or "\n" in note):
+        raise InputError("note", "expected one non-empty line of text", "gebc envelope prints it after its table")
     quad = None
     if "quadrotor" in t:
         from .quadrotor import quadrotor_from_dict
@@ -267,4 +273,4 @@ def scenario_from_dict(data: dict, path: str | None = None) -> Scenario:
     if quad is not None and filt.torque_max is None:  # the attitude filter flies the same actuators
         filt = replace(filt, torque_max=tuple(float(x) for x in quad.params.torque_max))
     return Scenario(name, system, barrier, controllers, _settings(t.get("algorithm")), data, path,
-                    _simulation(t.get("simulation")), filt, quad)
+                    _simulation(t.get("simulation")), filt, quad, note)

@@ -25,10 +25,10 @@ NAME = "z3"
 def _import_z3():
     try:
         import z3  # noqa: PLC0415
-    except ImportError as err:  # pragma: no cover - z3-solver is a declared dependency of this backend
-        from ..errors import InputError
+    except ImportError as err:  # z3-solver is an extra
+        from ..optional import missing
 
-        raise InputError("backend", "z3 is not installed", "pip install z3-solver") from err
+        raise missing("z3", "backend") from err
     return z3
 
 
