@@ -83,6 +83,22 @@ def test_parent_process_keeps_round_to_nearest():
     assert (1.0 / 3.0).hex() == "0x1.5555555555555p-2"
 
 
+@pytest.mark.parametrize("eps", [10.0, 3.0])
+def test_undecided_boxes_of_a_false_region_lead_to_a_proven_witness(eps):
+    """A coarse eps stops the paver with undecided boxes and no point codac itself found
+    negative (measured: 1 box at eps = 10, 64 at eps = 3, no midpoint proven): the local
+    search from those boxes must still refute this plainly false region, with a witness that
+    mpmath confirms."""
+    region = Region(0.0, 0.05, 0.0, 2.5)
+    result = decide_codac(COND, region, timeout=40, eps=eps)
+    assert result.status is Status.REFUTED, str(result)
+    assert "undecided" in result.raw and "local search" in result.message
+    w = result.witness
+    assert w.value[0] <= w.value[1] < 0
+    assert region.theta_lo <= w.theta <= region.theta_hi and region.omega_lo <= w.omega_norm <= region.omega_hi
+    assert mp_y2(w.theta, w.xi, w.omega) < 0
+
+
 def test_undecided_boxes_are_inconclusive_without_a_proven_witness():
     # a coarse eps leaves boxes undecided on a true region: never Refuted
     result = decide_codac(COND, Region(0.2, 0.21, 0.0, 1.35), timeout=20, eps=1.0)

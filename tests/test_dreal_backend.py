@@ -30,12 +30,23 @@ DREAL_WORDS = {"set-logic", "QF_NRA", "declare-fun", "Real", "assert", "check-sa
                "sinh", "cosh", "tanh", "exp", "log", "sqrt", "abs", "min", "max"}
 
 
+def mp_y2(w, cond=EULER):
+    """The condition at a witness with mpmath at 50 digits (xi renormalised in mpmath)."""
+    import mpmath
+
+    with mpmath.workdps(50):
+        xi = [mpmath.mpf(v) for v in w.xi]
+        n = mpmath.sqrt(sum(v * v for v in xi))
+        f = sp.lambdify(STATE_SYMBOLS, cond.y2, modules="mpmath")
+        return f(mpmath.mpf(w.theta), *[v / n for v in xi], *[mpmath.mpf(v) for v in w.omega])
+
+
 def test_missing_dreal_is_a_clear_input_error(monkeypatch):
     monkeypatch.setattr(dreal_backend, "dreal_available", lambda: False)
     with pytest.raises(InputError) as info:
         decide_dreal(EULER, FALSE_REGION)
     assert info.value.field == "backend"
-    assert "dReal is not installed" in str(info.value) and "pip install dreal" in str(info.value) and "IBEX" in str(info.value)
+    assert "not installed" in str(info.value) and "pip install dreal" in str(info.value) and "IBEX" in str(info.value)
 
 
 @pytest.mark.parametrize("cond", [EULER, GEOMETRIC], ids=["euler", "geometric"])
@@ -124,18 +135,29 @@ needs_fork = pytest.mark.skipif("fork" not in mp.get_all_start_methods(), reason
 def test_worker_plumbing_with_a_stand_in(monkeypatch):
     monkeypatch.setattr(dreal_backend, "dreal_available", lambda: True)
     witness = prove(EULER, FALSE_REGION).witness
+    true_region = Region(0.0, 0.05, 0.0, 1.0)
+    assert prove(EULER, true_region).status is Status.VERIFIED
     cases = [
-        (None, Status.VERIFIED, "unsat"),
-        (_point_box(witness.theta, witness.xi, witness.omega), Status.REFUTED, "proven counterexample"),
-        (_point_box(0.01, (0.0, 0.0, 1.0), (0.0, 0.0, 0.0)), Status.INCONCLUSIVE, "delta-sat box without a proven witness"),
-        ("crash", Status.INCONCLUSIVE, "IBEX exploded"),
+        (None, FALSE_REGION, Status.VERIFIED, "unsat"),
+        (_point_box(witness.theta, witness.xi, witness.omega), FALSE_REGION, Status.REFUTED, "midpoint is a proven counterexample"),
+        # a delta-sat box around a safe state (Omega = 0) of a false region: the local search from
+        # the box finds a real, proven counterexample inside the region
+        (_point_box(0.01, (0.0, 0.0, 1.0), (0.0, 0.0, 0.0)), FALSE_REGION, Status.REFUTED, "local search"),
+        # a delta-sat box on a true region (dReal may say delta-sat there): never Refuted
+        (_point_box(0.01, (0.0, 0.0, 1.0), (0.0, 0.0, 0.9)), true_region, Status.INCONCLUSIVE, "delta-sat box without a proven witness"),
+        ("crash", FALSE_REGION, Status.INCONCLUSIVE, "IBEX exploded"),
     ]
-    for answer, status, words in cases:
+    for answer, region, status, words in cases:
         monkeypatch.setitem(sys.modules, "dreal", _fake_dreal(answer))
-        res = decide_dreal(EULER, FALSE_REGION, timeout=30.0)
+        res = decide_dreal(EULER, region, timeout=30.0)
         assert res.status is status and words in res.message, str(res)
         if status is Status.REFUTED:
-            assert res.witness.value[1] < 0 and res.witness.theta == pytest.approx(witness.theta)
+            w = res.witness
+            assert w.value[0] <= w.value[1] < 0
+            assert region.theta_lo <= w.theta <= region.theta_hi and region.omega_lo <= w.omega_norm <= region.omega_hi
+            assert mp_y2(w) < 0
+    monkeypatch.setitem(sys.modules, "dreal", _fake_dreal(_point_box(witness.theta, witness.xi, witness.omega)))
+    assert decide_dreal(EULER, FALSE_REGION, timeout=30.0).witness.theta == pytest.approx(witness.theta)
 
 
 @needs_fork
@@ -159,9 +181,10 @@ def real_dreal():
 
 def test_real_dreal_refutes_a_false_region(real_dreal):
     res = decide_dreal(EULER, FALSE_REGION, timeout=60.0)
-    assert res.status in (Status.REFUTED, Status.INCONCLUSIVE)
-    if res.status is Status.REFUTED:
-        assert res.witness.value[1] < 0
+    assert res.status is Status.REFUTED, str(res)  # with the local search from its box
+    w = res.witness
+    assert w.value[1] < 0 and mp_y2(w) < 0
+    assert FALSE_REGION.theta_lo <= w.theta <= FALSE_REGION.theta_hi and w.omega_norm <= FALSE_REGION.omega_hi
 
 
 def test_real_dreal_never_refutes_a_true_region(real_dreal):

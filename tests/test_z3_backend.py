@@ -91,8 +91,13 @@ def test_unproven_model_is_inconclusive(monkeypatch):
 
 
 def test_timeout_is_inconclusive():
-    res = decide_z3(CASES["geometric-torque"], Region(0.1, 0.15, 0.0, 0.5), timeout=0.5)
-    assert res.status in (Status.VERIFIED, Status.INCONCLUSIVE)
+    # a true region of realistic size that z3 does not prove in time (README's backend table:
+    # Inconclusive at a 20 s limit): the answer must be Inconclusive, within the limit
+    region = Region(0.0, 0.05, 0.0, 1.5)
+    assert prove(CASES["geometric-torque"], region).status is Status.VERIFIED
+    res = decide_z3(CASES["geometric-torque"], region, timeout=0.5)
+    assert res.status is Status.INCONCLUSIVE, str(res)
+    assert "unknown" in res.message and res.raw["answer"] == "unknown"
     assert res.seconds < 10.0
 
 

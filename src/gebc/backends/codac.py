@@ -9,7 +9,9 @@ may be <= 0) applied box by box with bisection, runs over the region box (angles
 real +-pi): when every box contracts to empty no state violates the condition (Verified).
 A box's midpoint where codac's own evaluation of f is < 0 ends the search; that point (or the
 midpoints of the smallest boxes left) are re-checked with gebc's rigorous evaluator
-(:func:`~gebc.backends.proven_witness`) and reported Refuted only when proven there.
+(:func:`~gebc.backends.proven_witness`); when none is proven, a local minimisation inside the
+region starts from them (:func:`~gebc.backends.search_witness`) and its end points are checked
+the same way. Refuted only when a state is proven there.
 
 codac's C++ calls cannot be interrupted from Python, so the paver runs in a worker process
 ('fork') that is terminated at the wall-clock ``timeout`` (Inconclusive).
@@ -21,7 +23,6 @@ change every float result of the importing process (numpy, gebc's own evaluators
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import multiprocessing as mp
 import time
@@ -30,9 +31,10 @@ from typing import Any
 import numpy as np
 import sympy as sp
 
+from .. import optional
 from ..conditions import Conditions
 from ..prover import Region, Status, compile_condition
-from . import BackendResult, proven_witness, stop_worker
+from . import BackendResult, proven_witness, search_witness, stop_worker
 
 _VARS = sp.symbols("theta polar azimuth r polar_w azimuth_w", real=True)
 
@@ -173,7 +175,7 @@ def _worker(expression: sp.Expr, box: list[list[float]], eps: float, keep: int, 
 
 def available() -> bool:
     """Whether codac can be imported (checked without importing it: see the module docstring)."""
-    return importlib.util.find_spec("codac") is not None
+    return optional.available("codac")
 
 
 def decide_codac(conditions: Conditions, region: Region, *, condition: str = "y2", timeout: float = 30.0, eps: float = 1e-6, keep: int = 20) -> BackendResult:
@@ -182,11 +184,11 @@ def decide_codac(conditions: Conditions, region: Region, *, condition: str = "y2
     ``eps``: boxes whose widest side is below this are not bisected further (left undecided,
     and their midpoints tried as witnesses). ``timeout``: wall-clock seconds before the worker
     process is terminated (Inconclusive). Refuted only with a witness proven by gebc's
-    rigorous evaluator.
+    rigorous evaluator. Raises :class:`~gebc.optional.MissingDependency` without codac.
     """
-    start = time.perf_counter()
     if not available():
-        return BackendResult(Status.INCONCLUSIVE, "codac", 0.0, "codac is not installed (pip install codac)")
+        raise optional.missing("codac", "backend")
+    start = time.perf_counter()
     expression = chart_expression(conditions, condition)
     box = _region_box(region)
     ctx = mp.get_context("fork")
@@ -223,13 +225,19 @@ def decide_codac(conditions: Conditions, region: Region, *, condition: str = "y2
         points = [[0.5 * (a + b) for a, b in zip(l, h)] for l, h in zip(lo, hi)]
         raw = {"boxes": n, "undecided": count, "lo": lo, "hi": hi}
         message = f"{count} boxes narrower than eps={eps} possibly violate {condition} >= 0"
+    states = []
     for x in points:
         x = list(x)
         if region.omega_lo < region.omega_hi:  # keep |Omega| inside the shell despite rounding
             x[3] = min(max(x[3], region.omega_lo * (1 + 1e-12)), region.omega_hi * (1 - 1e-12))
         theta, xi, omega = _state(np.asarray(x))
         theta = min(max(theta, region.theta_lo), region.theta_hi)
+        states.append((theta, xi, omega))
         w = proven_witness(compiled, theta, xi, omega)
         if w is not None and region.omega_lo <= w.omega_norm <= region.omega_hi:
             return result(Status.REFUTED, message + "; witness proven by gebc's evaluator", w, raw)
-    return result(Status.INCONCLUSIVE, message + "; no candidate point proven negative", raw=raw)
+    # the boxes point at where a counterexample may be: search from them inside the region
+    w = search_witness(compiled, region, states)
+    if w is not None:
+        return result(Status.REFUTED, message + "; a counterexample found by local search from them, proven by gebc's evaluator", w, raw)
+    return result(Status.INCONCLUSIVE, message + "; no candidate point proven negative, none found by local search", raw=raw)

@@ -7,7 +7,9 @@ same one :func:`gebc.backends.smtlib.export_smt` prints in the dReal dialect) an
 a hard wall-clock timeout.
 
 Answers: unsat -> Verified. A delta-sat box is NOT a counterexample: its midpoint is re-checked
-with gebc's rigorous evaluator and reported Refuted only when proven there, else Inconclusive.
+with gebc's rigorous evaluator; when that fails, a local minimisation of the condition inside the
+region starts from the box (:func:`~gebc.backends.search_witness`) and its end point is
+re-checked the same way. Refuted only when a state is proven there, else Inconclusive.
 dReal builds its constants as doubles, so the negated query is asserted with a small positive
 ``margin`` (``condition < margin``): unsat then still proves ``condition >= 0`` although each
 constant may be off by half an ulp.
@@ -26,7 +28,7 @@ import sympy as sp
 from ..conditions import OMEGA, STATE_SYMBOLS, THETA, XI, Conditions
 from ..errors import InputError
 from ..prover import Region, Status, compile_condition
-from . import BackendResult, proven_witness, stop_worker
+from . import BackendResult, proven_witness, search_witness, stop_worker
 from .smtlib import _state_expression
 
 NAME = "dreal"
@@ -45,7 +47,9 @@ def dreal_available() -> bool:
 
 def _require_dreal() -> None:
     if not dreal_available():
-        raise InputError("backend", "dReal is not installed", "pip install dreal (needs the IBEX library)")
+        from ..optional import missing
+
+        raise missing("dreal", "backend")
 
 
 # worker side (runs in the child process) -----------------------------------------------------
@@ -132,8 +136,8 @@ def decide_dreal(conditions: Conditions, region: Region, *, condition: str = "y2
                  margin: float = 1e-9) -> BackendResult:
     """Decide ``condition >= 0`` on ``region`` with dReal (delta-complete), in a killable worker.
 
-    unsat -> Verified; delta-sat -> Refuted only if the box midpoint is a proven counterexample,
-    else Inconclusive; timeout (``timeout`` s of wall clock, then the worker is terminated) or a
+    unsat -> Verified; delta-sat -> Refuted only if the box midpoint, or the end of a local
+    search from the box inside the region, is a proven counterexample, else Inconclusive; timeout (``timeout`` s of wall clock, then the worker is terminated) or a
     dReal error -> Inconclusive. Raises :class:`~gebc.errors.InputError` when dReal is missing.
     """
     _require_dreal()
@@ -178,7 +182,15 @@ def decide_dreal(conditions: Conditions, region: Region, *, condition: str = "y2
     if r > region.omega_hi or r < region.omega_lo:
         target = min(max(r, region.omega_lo), region.omega_hi)
         omega = omega * (target / r) if r > 0 else np.array([0.0, 0.0, target])
-    witness = proven_witness(compile_condition(conditions, condition), theta, xi, omega)
-    if witness is None:
-        return result(Status.INCONCLUSIVE, "delta-sat box without a proven witness")
-    return result(Status.REFUTED, "delta-sat box whose midpoint is a proven counterexample", witness)
+    compiled = compile_condition(conditions, condition)
+    witness = proven_witness(compiled, theta, xi, omega)
+    if witness is not None:
+        return result(Status.REFUTED, "delta-sat box whose midpoint is a proven counterexample", witness)
+    # the box points at where a counterexample may be: search from it inside the region
+    rng = np.random.default_rng(0)
+    starts = [(theta, xi, omega)] + [(rng.uniform(*payload[THETA.name]), np.array([rng.uniform(*payload[x.name]) for x in XI]),
+                                      np.array([rng.uniform(*payload[w.name]) for w in OMEGA])) for _ in range(3)]
+    witness = search_witness(compiled, region, starts)
+    if witness is not None:
+        return result(Status.REFUTED, "delta-sat box; a counterexample found by local search from it, proven by gebc's evaluator", witness)
+    return result(Status.INCONCLUSIVE, "delta-sat box without a proven witness (none at its midpoint, none found by local search from it)")
