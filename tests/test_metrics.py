@@ -42,3 +42,12 @@ def test_metrics_of_the_gains_reordered_envelope():
     assert round(k1.cap_binds_from_deg) == 31 and round(k2.cap_binds_from_deg) == 28
     assert k2.area > k1.area > 0 and 0 < k1.cap_ratio < k2.cap_ratio < 1
     assert float(certified_value(result["K2"], 0.0)) == result["K2"].values[0]
+
+
+def test_metrics_in_the_json_and_the_summary(tmp_path):
+    result = EnvelopeResult.load(ROOT / "docs" / "paper-gains-reordered" / "envelope.json")
+    data = result.as_dict()
+    assert [c["metrics"]["area"] for c in data["controllers"]] == [result.metrics("K1").area, result.metrics("K2").area]
+    result.save(tmp_path)
+    assert EnvelopeResult.load(tmp_path).metrics("K2") == result.metrics("K2")
+    assert "K2: certified area 1.1770 rad^2/s" in result.summary() and "the cap binds from 28.0 deg" in result.summary()

@@ -145,6 +145,12 @@ class EnvelopeResult:
             limits = {k: sum(s.limit == k for s in e.slices) for k in sorted({s.limit for s in e.slices})}
             worst = max([s.v_hi - s.v_lo for s in e.slices if s.v_hi is not None and s.limit != "clip"], default=0.0)
             lines.append(f"{e.name}: {e.boxes} boxes, {e.seconds:.2f} s of work, slices limited by {limits}, widest bracket {worst:.2e}")
+        for e in self.envelopes:
+            m = self.metrics(e.name)
+            at = ", ".join(f"{v:.3f} at {a:g} deg" for a, v in zip(m.attitudes_deg, m.values))
+            binds = "never" if m.cap_binds_from_deg is None else f"from {m.cap_binds_from_deg:.1f} deg"
+            lines.append(f"{e.name}: certified area {m.area:.4f} rad^2/s ({m.cap_ratio:.1%} of the area under the cap), V = {at}; "
+                         f"the cap binds {binds}")
         if any(s.limit == "clip" for e in self.envelopes for s in e.slices):
             lines.append("clip: the slice proved its predecessor's value + delta and takes the predecessor's value; its own limit is higher and "
                          "was not bracketed (widest bracket counts the other slices; gebc envelope --full-brackets brackets every slice)")
@@ -154,10 +160,16 @@ class EnvelopeResult:
         return self.summary()
 
     # --- files ----------------------------------------------------------------------------
+    def metrics(self, name: str, **options: Any):
+        """:func:`gebc.metrics.envelope_metrics` of controller ``name`` (cap clipped at v_max)."""
+        from .metrics import envelope_metrics
+
+        return envelope_metrics(self[name], v_max=self.settings.get("v_max", math.inf), **options)
+
     def as_dict(self) -> dict:
         return {"format": FORMAT, "provenance": self.provenance, "scenario": self.scenario, "settings": self.settings,
                 "barrier": self.barrier, "wall_seconds": self.wall_seconds,
-                "controllers": [e.as_dict() for e in self.envelopes]}
+                "controllers": [{**e.as_dict(), "metrics": self.metrics(e.name).as_dict()} for e in self.envelopes]}
 
     def save(self, directory: str | os.PathLike) -> tuple[Path, Path]:
         """Write ``envelope.json`` and ``envelope.csv`` into ``directory``."""
