@@ -2,7 +2,10 @@
 ones fail, and the ball arithmetic underneath is sound where arb itself is loose or NaN."""
 
 import copy
+import json
 import math
+import os
+import zlib
 
 import mpmath
 import numpy as np
@@ -11,6 +14,8 @@ import sympy as sp
 from flint import arb
 
 from gebc.certificate import ArbProgram, ball, check_certificate, check_cover
+from gebc.conditions import Conditions
+from gebc.config import load_scenario
 from gebc.model import AttitudeSystem, Uncertainty
 from gebc.prover import Region, compile_condition, prove
 from gebc.results import certificate_dict, load_certificate, save_certificate
@@ -30,8 +35,14 @@ def certificate(name: str, region: Region, status: str) -> dict:
         rc = _COMPILED[name]
         proof = prove(CASES[name], region, compiled=rc, keep_leaves=True)
         assert str(proof.status) == status, str(proof)
-        _CERTS[key] = certificate_dict(proof, rc)
+        _CERTS[key] = {**certificate_dict(proof, rc), "_case": name}  # the checker ignores "_case"
     return copy.deepcopy(_CERTS[key])
+
+
+def check(cert: dict, **kw):
+    """check_certificate against the test case's own conditions (these certificates come from
+    models built in Python, without a scenario record)."""
+    return check_certificate(cert, conditions=CASES[cert["_case"]], **kw)
 
 
 TRUE = {
@@ -137,7 +148,7 @@ def test_cover_check():
 @pytest.mark.parametrize("name", list(TRUE))
 def test_verified_certificates_check(name):
     cert = certificate(name, TRUE[name], "Verified")
-    report = check_certificate(cert)
+    report = check(cert)
     assert report.ok, str(report)
     assert report.status == "Verified" and report.leaves == len(cert["leaves"]["lo"]) > 0
     assert report.mode == ("generic" if name == "custom-nonpolynomial" else "quadratic")
@@ -147,7 +158,7 @@ def test_verified_certificates_check(name):
 @pytest.mark.parametrize("name", list(FALSE))
 def test_refuted_certificates_check(name):
     cert = certificate(name, FALSE[name], "Refuted")
-    report = check_certificate(cert)
+    report = check(cert)
     assert report.ok, str(report)
     assert report.status == "Refuted"
 
@@ -160,21 +171,69 @@ def test_round_trip_through_json(tmp_path):
     data = load_certificate(path)
     assert data["leaves"]["lo"] == proof.leaves_lo.tolist() and data["leaves"]["mu"] == proof.leaves_mu.tolist()
     assert np.array_equal(np.array(data["leaves"]["hi"]), proof.leaves_hi)
-    assert check_certificate(path).ok
-    assert check_certificate(str(path)).ok
+    assert check_certificate(path, conditions=CASES[name]).ok
+    assert check_certificate(str(path), conditions=CASES[name]).ok
 
 
 # --- tampering ---------------------------------------------------------------------------------
-def test_deleted_leaf_is_caught():
-    for name in ("K1-reordered", "custom-nonpolynomial"):
-        cert = certificate(name, TRUE[name], "Verified")
-        i = len(cert["leaves"]["lo"]) // 2
+def leaf_positions(n: int, key: str) -> list[int]:
+    """The first, the middle, the last and three random leaves (seeded by a stable hash)."""
+    rng = np.random.default_rng(zlib.crc32(key.encode()))
+    return sorted({0, n // 2, n - 1, *(int(i) for i in rng.integers(1, n - 1, 3))})
+
+
+@pytest.mark.parametrize("name", ["K1-reordered", "K2-acceleration", "custom-nonpolynomial"])
+def test_deleted_leaf_is_caught_wherever_it_is(name):
+    base = certificate(name, TRUE[name], "Verified")
+    for i in leaf_positions(len(base["leaves"]["lo"]), f"delete-{name}"):
+        cert = copy.deepcopy(base)
         for key in ("lo", "hi"):
             del cert["leaves"][key][i]
         if cert["leaves"]["mu"] is not None:
             del cert["leaves"]["mu"][i]
-        report = check_certificate(cert)
-        assert not report.ok and "cover" in report.message, str(report)
+        report = check(cert)
+        assert not report.ok and "cover" in report.message, (i, str(report))
+
+
+def leaf_M(cert: dict, i: int) -> np.ndarray:
+    """M (3x3, floats) of the certificate's quadratic form at the centre of leaf i."""
+    q = cert["quadratic"]
+    variables = [sp.Symbol(v, real=True) for v in q["variables"]]
+    m = [float(sp.sympify(e).subs(dict(zip(variables, 0.5 * (np.array(cert["leaves"]["lo"][i]) + cert["leaves"]["hi"][i]))))) for e in q["M"]]
+    return np.array([[m[0], m[1], m[2]], [m[1], m[3], m[4]], [m[2], m[4], m[5]]])
+
+
+@pytest.mark.parametrize("name", ["K1-reordered", "K2-acceleration", "geometric-nondiagonal"])
+def test_tampered_multiplier_is_caught_at_any_leaf(name):
+    """A leaf's mu forged where the checker must catch it, at the first, the last and random
+    leaves: one leaf false means the certificate fails, at that leaf. A mu between lambda_min(M)
+    and 0 (and the forged mu = -0.5) makes N = M - mu I indefinite or negative definite, where
+    the final inequality alone can still hold: the positive-definiteness checks must say so."""
+    base = certificate(name, TRUE[name], "Verified")
+    n = len(base["leaves"]["lo"])
+    pd = ("N11 = M11 - mu", "N11 N22 - N12^2", "det N")
+    for i in leaf_positions(n, f"mu-{name}"):
+        lam = np.linalg.eigvalsh(leaf_M(base, i))
+        assert lam[0] < base["leaves"]["mu"][i] < 0 or base["leaves"]["mu"][i] < lam[0]
+        for bad_mu, reasons in ((0.5 * lam[0], pd), (-0.5, pd), (-1e6, ("mu Vb^2",))):
+            if bad_mu == -0.5:
+                assert lam[0] < -0.5, lam  # -0.5 lies between lambda_min(M) and 0 here
+            cert = copy.deepcopy(base)
+            cert["leaves"]["mu"][i] = bad_mu
+            report = check(cert)
+            assert not report.ok, (i, bad_mu, str(report))
+            assert [f.leaf for f in report.failures] == [i], (i, bad_mu, str(report))
+            assert any(r in report.failures[0].reason for r in reasons), (i, bad_mu, report.failures[0].reason)
+
+
+def test_every_leaf_is_checked():
+    """The forged mu = -0.5 on each leaf in turn: no leaf may go unchecked."""
+    base = certificate("K1-reordered", TRUE["K1-reordered"], "Verified")
+    for i in range(len(base["leaves"]["lo"])):
+        cert = copy.deepcopy(base)
+        cert["leaves"]["mu"][i] = -0.5
+        report = check(cert, max_splits=4)
+        assert not report.ok and [f.leaf for f in report.failures] == [i], (i, str(report))
 
 
 def test_overlapping_leaf_is_caught():
@@ -185,7 +244,7 @@ def test_overlapping_leaf_is_caught():
     vol = lambda i: np.prod(np.subtract(hi[i], lo[i]))  # noqa: E731
     i, j = next((i, j) for i in range(len(lo)) for j in range(i + 1, len(lo)) if vol(i) == vol(j))
     lo[j], hi[j] = list(lo[i]), list(hi[i])
-    report = check_certificate(cert)
+    report = check(cert)
     assert not report.ok and "cover" in report.message, str(report)
 
 
@@ -193,7 +252,7 @@ def test_overlapping_leaf_is_caught():
 def test_bad_multiplier_is_caught(bad_mu):
     cert = certificate("K1-reordered", TRUE["K1-reordered"], "Verified")
     cert["leaves"]["mu"][3] = bad_mu
-    report = check_certificate(cert)
+    report = check(cert)
     assert not report.ok, str(report)
     assert [f.leaf for f in report.failures] == [3]
 
@@ -201,17 +260,17 @@ def test_bad_multiplier_is_caught(bad_mu):
 def test_raised_omega_bound_is_caught():
     cert = certificate("K1-reordered", TRUE["K1-reordered"], "Verified")
     cert["region"]["omega"][1] = 2.5  # the claim is now false (the region is Refuted)
-    report = check_certificate(cert)
+    report = check(cert)
     assert not report.ok and report.failures, str(report)
     cert = certificate("custom-nonpolynomial", TRUE["custom-nonpolynomial"], "Verified")
     cert["region"]["omega"][1] = 2.5  # generic leaves no longer cover the shell
-    assert not check_certificate(cert).ok
+    assert not check(cert).ok
 
 
 def test_tampered_quadratic_form_is_caught():
     cert = certificate("K1-reordered", TRUE["K1-reordered"], "Verified")
     cert["quadratic"]["c0"] = sp.srepr(sp.sympify(cert["quadratic"]["c0"]) + 100)  # an easier, false bound
-    report = check_certificate(cert)
+    report = check(cert)
     assert not report.ok and "quadratic decomposition" in report.message, str(report)
 
 
@@ -219,23 +278,136 @@ def test_tampered_witness_is_caught():
     base = certificate("K1-reordered", FALSE["K1-reordered"], "Refuted")
     safe = copy.deepcopy(base)
     safe["witness"]["coordinates"][3:] = [0.0, 0.0, 0.0]  # Omega = 0 near theta = 0: y2 > 0
-    assert not check_certificate(safe).ok
+    assert not check(safe).ok
     outside = copy.deepcopy(base)
     outside["witness"]["coordinates"][0] = 0.5  # theta outside the region
-    assert not check_certificate(outside).ok
+    assert not check(outside).ok
     too_fast = copy.deepcopy(base)
     too_fast["region"]["omega"][1] = 2.0  # the witness (|Omega| = 2.5) is outside the region now
-    assert not check_certificate(too_fast).ok
+    assert not check(too_fast).ok
     gen = certificate("custom-nonpolynomial", FALSE["custom-nonpolynomial"], "Refuted")
     gen["witness"]["coordinates"][3] = 0.0  # r = 0
-    assert not check_certificate(gen).ok
+    assert not check(gen).ok
 
 
 def test_malformed_and_claimless_certificates_fail():
     cert = certificate("K1-reordered", TRUE["K1-reordered"], "Verified")
-    assert not check_certificate({**cert, "format": "other"}).ok
-    assert not check_certificate({**cert, "status": "Inconclusive"}).ok
+    assert not check({**cert, "format": "other"}).ok
+    assert not check({**cert, "status": "Inconclusive"}).ok
     broken = copy.deepcopy(cert)
     del broken["leaves"]
-    report = check_certificate(broken)
+    report = check(broken)
     assert not report.ok and "malformed" in report.message
+
+
+# --- the condition is rebuilt from the recorded scenario -----------------------------------------
+EXAMPLES = os.path.join(os.path.dirname(__file__), "..", "examples")
+REORDERED = os.path.join(EXAMPLES, "paper-gains-reordered.toml")
+_SCENARIO_CERTS: dict = {}
+
+
+def scenario_certificate(region: Region, status: str, controller: str = "K1", scenario_file: str = REORDERED) -> dict:
+    """A certificate as gebc verify --certificate writes it: with the scenario record."""
+    key = (region, controller, scenario_file)
+    if key not in _SCENARIO_CERTS:
+        sc = load_scenario(scenario_file)
+        cond = Conditions(sc.system, sc.controller(controller), sc.barrier)
+        rc = compile_condition(cond)
+        proof = prove(cond, region, compiled=rc)
+        assert str(proof.status) == status, str(proof)
+        record = {"name": sc.name, "path": scenario_file, "controller": controller, **sc.source}
+        _SCENARIO_CERTS[key] = json.loads(json.dumps(certificate_dict(proof, rc, scenario=record)))  # as on disk
+    return copy.deepcopy(_SCENARIO_CERTS[key])
+
+
+def test_recorded_scenario_rebuilds_the_condition():
+    for cert in (scenario_certificate(Region(0.0, 0.05, 0.0, 1.5), "Verified"), scenario_certificate(Region(0.0, 0.05, 0.0, 2.5), "Refuted"),
+                 scenario_certificate(Region(0.0, 0.05, 0.0, 1.5), "Verified", "geometric", os.path.join(EXAMPLES, "geometric-pd.toml"))):
+        report = check_certificate(cert)
+        assert report.ok, str(report)
+        assert "rebuilt from controller" in report.condition and "identical" in report.condition
+
+
+def _forge_easier(cert: dict, shift: int = 100) -> dict:
+    """The forgery of issue 9: 100 added to the expression and to c0, the region widened to a
+    provably false one. The quadratic identity, the coverage and every leaf still check."""
+    forged = copy.deepcopy(cert)
+    forged["expression"] = sp.srepr(sp.sympify(forged["expression"]) + shift)
+    forged["quadratic"]["c0"] = sp.srepr(sp.sympify(forged["quadratic"]["c0"]) + shift)
+    forged["region"]["omega"][1] = 2.5
+    return forged
+
+
+def test_forged_easier_condition_is_caught(monkeypatch):
+    import gebc.certificate as checker
+
+    forged = _forge_easier(scenario_certificate(Region(0.0, 0.05, 0.0, 1.5), "Verified"))
+    assert prove(CASES["K1-reordered"], Region(0.0, 0.05, 0.0, 2.5)).refuted  # the claim is false
+    report = check_certificate(forged)
+    assert not report.ok and "is not y2 of controller 'K1'" in report.message, str(report)
+    assert not check_certificate(forged, conditions=CASES["K1-reordered"]).ok
+    # without the comparison the forgery would pass: the test is about the rebuild
+    monkeypatch.setattr(checker, "_rebuild_check", lambda *a: (None, ""))
+    assert check_certificate(forged).ok
+
+
+def test_forged_refutation_is_caught():
+    cert = scenario_certificate(Region(0.0, 0.05, 0.0, 2.5), "Refuted")
+    forged = copy.deepcopy(cert)
+    forged["expression"] = sp.srepr(sp.sympify(forged["expression"]) - 100)  # negative everywhere
+    forged["region"]["omega"][1] = 1.5  # a true region
+    x = forged["witness"]["coordinates"]
+    forged["witness"]["coordinates"] = x[:3] + [v * 1.4 / math.sqrt(sum(w * w for w in x[3:])) for v in x[3:]]
+    report = check_certificate(forged)
+    assert not report.ok and "is not y2" in report.message, str(report)
+
+
+@pytest.mark.parametrize("edit", ["gain", "inertia", "uncertainty", "barrier", "controller", "missing", "empty", "no controller"])
+def test_edited_scenario_record_is_caught(edit):
+    cert = scenario_certificate(Region(0.0, 0.05, 0.0, 1.5), "Verified")
+    sc = cert["scenario"]
+    if edit == "gain":
+        sc["controllers"][0] = {"name": "K1", "kp": [2.0, 2.0, 1.5], "kd": [0.025, 0.025, 0.029]}  # K1 reordered, kd3 edited
+    elif edit == "inertia":
+        sc["system"]["J"][2] = 0.0021
+    elif edit == "uncertainty":
+        sc["system"]["uncertainty"] = {"kind": "ball", "radius": 0.3}
+    elif edit == "barrier":
+        sc["barrier"]["lambda1"] = 21.0
+    elif edit == "controller":
+        sc["controller"] = "K2"
+    elif edit == "missing":
+        del cert["scenario"]
+    elif edit == "empty":
+        cert["scenario"] = {}
+    else:
+        del sc["controller"]
+    report = check_certificate(cert)
+    assert not report.ok, (edit, str(report))
+    expected = {"missing": "records no scenario", "empty": "records no scenario", "no controller": "names no controller"}.get(edit, "is not y2")
+    assert expected in report.message, (edit, report.message)
+
+
+def test_unedited_gain_written_out_still_checks():
+    """The record is compared by what it defines, not by its text: K1 written with explicit
+    gains instead of the preset is the same controller."""
+    cert = scenario_certificate(Region(0.0, 0.05, 0.0, 1.5), "Verified")
+    cert["scenario"]["controllers"][0] = {"name": "K1", "kp": [2.0, 2.0, 1.5], "kd": [0.025, 0.025, 0.028]}
+    report = check_certificate(cert)
+    assert report.ok, str(report)
+
+
+def test_cli_rejects_a_forged_certificate(tmp_path):
+    from typer.testing import CliRunner
+
+    from gebc.cli import app
+
+    runner = CliRunner()
+    ok = runner.invoke(app, ["verify", REORDERED, "--theta", "0", "0.05", "--omega", "0", "1.5", "--controller", "K1", "--certificate", str(tmp_path / "c.json")])
+    assert ok.exit_code == 0, ok.output
+    data = json.loads((tmp_path / "c.json").read_text())
+    (tmp_path / "forged.json").write_text(json.dumps(_forge_easier(data)))
+    r = runner.invoke(app, ["check-certificate", str(tmp_path / "forged.json")])
+    assert r.exit_code == 1 and "REJECTED" in r.output and "is not y2" in r.output, r.output
+    r = runner.invoke(app, ["check-certificate", str(tmp_path / "c.json")])
+    assert r.exit_code == 0 and "rebuilt from controller 'K1'" in r.output, r.output

@@ -3,10 +3,20 @@
 A certificate (:func:`gebc.results.certificate_dict`) carries its condition as SymPy ``srepr``
 text. This module parses that text with SymPy and evaluates it with ``flint.arb`` balls through
 its own small evaluator; it shares no code with gebc's interval arithmetic, gradients,
-evaluators or prover, so a bug there cannot hide itself here.
+evaluators or prover, so a bug there cannot hide itself here. (The model code that states the
+condition is used, once, to rebuild it for comparison; see below.)
 
 What is checked:
 
+* **The condition**: the certificate's expression is the condition its recorded scenario defines.
+  The scenario record (the scenario file's tables, and the controller's name) is rebuilt with
+  gebc's model code (:func:`gebc.config.scenario_from_dict`, the controller, the SymPy
+  definition in :mod:`gebc.conditions`: the statement of the question, not its proof), put on
+  the certificate's chart, and compared with the certificate's expression (srepr, else a
+  difference that expands to 0). A certificate without a scenario record, or whose expression
+  differs (an edited expression, gain or model), fails: otherwise a certificate could prove
+  an easier condition than the one it names. Certificates of models built in Python are
+  checked with ``check_certificate(cert, conditions=...)``.
 * **Verified, quadratic mode**: the certificate's M, g, c0 are the exact quadratic
   decomposition of its expression in (w1, w2, w3) (symbolic identity, SymPy), and on every leaf
   (theta, polar, azimuth) with its multiplier ``mu < 0``: ``N = M - mu I`` is positive definite
@@ -513,6 +523,8 @@ class CheckReport:
     seconds: float = 0.0
     message: str = ""
     coverage: str = ""
+    condition: str = ""  # what the expression was compared with
+
 
     def __str__(self) -> str:
         verdict = "certificate OK" if self.ok else "certificate REJECTED"
@@ -520,6 +532,8 @@ class CheckReport:
         if self.status == "Verified":
             text += f", {self.leaves} leaves checked ({self.leaves_split} needed splitting, {self.boxes} boxes evaluated)"
         text += f" in {self.seconds:.2f} s"
+        if self.condition:
+            text += f"\n  condition: {self.condition}"
         if self.coverage:
             text += f"\n  coverage: {self.coverage}"
         if self.message:
@@ -648,8 +662,100 @@ def _load(cert: dict | str | Path) -> dict:
     return data
 
 
-def check_certificate(cert: dict | str | Path, *, max_splits: int = 64, max_failures: int = 20) -> CheckReport:
+# ------------------------------------------------------------------------------------------
+# the condition itself: rebuilt from the recorded scenario, never taken from the certificate
+# ------------------------------------------------------------------------------------------
+#: keys gebc adds to a certificate's record of the scenario file (they are no TOML keys)
+SCENARIO_METADATA = ("path", "controller")
+_CHART_POINT = sp.symbols("theta polar azimuth", real=True)
+_CHART_W = sp.symbols("w1:4", real=True)
+_CHART_GENERIC = sp.symbols("r polar_w azimuth_w", real=True)
+
+
+def _unit(p: sp.Expr, a: sp.Expr) -> sp.Matrix:
+    return sp.Matrix([sp.sin(p) * sp.cos(a), sp.sin(p) * sp.sin(a), sp.cos(p)])
+
+
+def scenario_conditions(scenario: dict, controller: str | None = None) -> Any:
+    """The :class:`gebc.conditions.Conditions` of a certificate's recorded scenario.
+
+    ``scenario`` is the certificate's ``scenario`` record: the scenario file's tables as parsed
+    (plus ``path`` and ``controller``, which gebc adds); ``controller`` defaults to the recorded
+    one. Built with gebc's model code (config, controllers, conditions: the definition of the
+    question), never with its interval, gradient, evaluator or prover code. Raises ValueError
+    when the record is missing or does not build.
+    """
+    from .conditions import Conditions  # noqa: PLC0415 - the model, imported only here
+    from .config import scenario_from_dict  # noqa: PLC0415
+
+    if not isinstance(scenario, dict):
+        raise ValueError(f"the recorded scenario is not a table: {scenario!r}")
+    source = {k: v for k, v in scenario.items() if k not in SCENARIO_METADATA}
+    name = controller if controller is not None else scenario.get("controller")
+    if not source or not {"system", "barrier", "controllers"} <= set(source):
+        raise ValueError("the certificate records no scenario to rebuild its condition from")
+    if name is None:
+        raise ValueError("the certificate's scenario names no controller")
+    try:
+        sc = scenario_from_dict(source)
+        return Conditions(sc.system, sc.controller(str(name)), sc.barrier)
+    except ValueError as err:
+        raise ValueError(f"the recorded scenario does not build: {err}") from None
+
+
+def chart_expression(conditions: Any, condition: str, mode: str) -> sp.Expr:
+    """``conditions[condition]`` over the certificate's chart (its ``chart`` field):
+    ``xi = (sin polar cos azimuth, sin polar sin azimuth, cos polar)`` and, in quadratic mode,
+    ``Omega = (w1, w2, w3)``, in generic mode ``Omega = r u(polar_w, azimuth_w)``."""
+    from .conditions import CONDITION_NAMES  # noqa: PLC0415
+
+    if condition not in CONDITION_NAMES:
+        raise ValueError(f"condition {condition!r} is not one gebc can rebuild ({list(CONDITION_NAMES)})")
+    t, p, a = _CHART_POINT
+    xi = _unit(p, a)
+    if mode == "quadratic":
+        W = sp.Matrix(_CHART_W)
+        return conditions.expressions(t, xi, W, sum(w**2 for w in _CHART_W))[condition]
+    r, pw, aw = _CHART_GENERIC
+    return conditions.expressions(t, xi, r * _unit(pw, aw), r**2)[condition]
+
+
+def _same_expression(text: str, expression: sp.Expr, rebuilt: sp.Expr) -> bool:
+    """The certificate's expression (srepr ``text``, parsed as ``expression``) is the rebuilt one:
+    the same srepr, or (another SymPy's canonical form) a difference that expands to 0."""
+    if text == sp.srepr(rebuilt):
+        return True
+    return sp.expand(expression - rebuilt) == 0
+
+
+def _rebuild_check(data: dict, expression: sp.Expr, mode: str, conditions: Any) -> tuple[str | None, str]:
+    """(None, what was compared) if the certificate's expression is the condition rebuilt from
+    its scenario (or from ``conditions``), else (why not, "")."""
+    condition = str(data.get("condition"))
+    scenario = data.get("scenario") or {}
+    try:
+        if conditions is None:
+            conditions = scenario_conditions(scenario)
+            origin = f"controller {scenario.get('controller')!r} of the recorded scenario {scenario.get('name', '?')!r}"
+        else:
+            origin = f"controller {getattr(conditions.controller, 'name', '?')!r} of the given conditions"
+        rebuilt = chart_expression(conditions, condition, mode)
+    except ValueError as err:
+        return f"cannot rebuild the condition: {err}", ""
+    if not _same_expression(str(data["expression"]), expression, rebuilt):
+        return (f"the certificate's expression is not {condition} of {origin} "
+                "(rebuilt from the scenario: the expression, a gain or the model was edited)"), ""
+    return None, f"{condition} rebuilt from {origin}: identical to the certificate's expression"
+
+
+def check_certificate(cert: dict | str | Path, *, max_splits: int = 64, max_failures: int = 20, conditions: Any = None) -> CheckReport:
     """Re-check a gebc certificate (dict, or path of its JSON file) independently.
+
+    The condition the leaves are checked against is the one the certificate's recorded scenario
+    defines (:func:`scenario_conditions`), rebuilt and compared with the certificate's
+    expression: a certificate whose expression differs, or that records no scenario, fails.
+    ``conditions`` (a :class:`gebc.conditions.Conditions`) replaces the recorded scenario, for
+    certificates of models built in Python.
 
     ``max_splits``: bisections allowed per leaf before it counts as failed.
     ``max_failures``: stop after this many failed leaves (the result is already ``ok=False``).
@@ -658,7 +764,7 @@ def check_certificate(cert: dict | str | Path, *, max_splits: int = 64, max_fail
     old_prec = ctx.prec
     ctx.prec = _PREC
     try:
-        report = _check(_load(cert), max_splits, max_failures)
+        report = _check(_load(cert), max_splits, max_failures, conditions)
     except (KeyError, TypeError, ValueError, IndexError, SyntaxError, sp.SympifyError) as exc:
         report = CheckReport(False, "?", "?", message=f"malformed certificate: {type(exc).__name__}: {exc}")
     finally:
@@ -667,7 +773,7 @@ def check_certificate(cert: dict | str | Path, *, max_splits: int = 64, max_fail
     return report
 
 
-def _check(data: dict, max_splits: int, max_failures: int) -> CheckReport:
+def _check(data: dict, max_splits: int, max_failures: int, conditions: Any = None) -> CheckReport:
     status, mode = str(data.get("status")), str(data.get("mode"))
     report = CheckReport(False, status, mode)
     if data.get("format") != CERTIFICATE_FORMAT:
@@ -687,6 +793,10 @@ def _check(data: dict, max_splits: int, max_failures: int) -> CheckReport:
     expected = ["theta", "polar", "azimuth", "w1", "w2", "w3"] if mode == "quadratic" else ["theta", "polar", "azimuth", "r", "polar_w", "azimuth_w"]
     if [s.name for s in point_vars] != expected:
         report.message = f"point variables {[s.name for s in point_vars]} are not the {mode} chart's {expected}"
+        return report
+    why, report.condition = _rebuild_check(data, expression, mode, conditions)
+    if why is not None:
+        report.message = why
         return report
     point = ArbProgram([expression], point_vars)
 
