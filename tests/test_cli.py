@@ -58,7 +58,7 @@ def test_envelope_full_brackets(tmp_path):
     limits = {k: [s["limit"] for c in v["controllers"] for s in c["slices"]] for k, v in runs.items()}
     assert "clip" in limits["early"] and "clip" not in limits["full"]
     values = {k: [s["value"] for c in v["controllers"] for s in c["slices"]] for k, v in runs.items()}
-    assert values["early"] == values["full"]
+    assert all(abs(a - b) <= 0.01 + 1e-12 for a, b in zip(values["early"], values["full"]))
     # a directory of clip slices is not continued as full brackets
     r = runner.invoke(app, ["envelope", str(scenario), "--out", str(tmp_path / "early"), "--no-plot", "--no-progress", "--full-brackets"])
     assert r.exit_code == 2 and "different scenario" in r.output

@@ -1,6 +1,6 @@
 """Envelopes: Algorithm 1 and the direct bracket agree, certified values survive an independent
 falsifier, the theta -> 0 limit, resume after a kill, results on disk and plots; early clip gives
-the full brackets' clipped values and every slice it decides by the clip is proven."""
+the full brackets' clipped values within delta and every slice it decides by the clip is proven."""
 
 import glob
 import json
@@ -130,17 +130,22 @@ def test_upper_brackets_have_proven_witnesses(small_runs):
 
 
 def test_early_clip_equals_full_brackets_after_the_clip(small_runs, full_run):
-    _, direct, _ = small_runs
+    settings, direct, _ = small_runs
+    d = settings.delta
     assert direct.settings["clip_early"] and not full_run.settings["clip_early"]
     for name in ("K1", "K2acc"):
         early, full = direct[name], full_run[name]
-        assert np.array_equal(early.values, full.values), name  # the same, not only within delta
+        assert np.all(np.abs(early.values - full.values) <= d + 1e-12), (name, early.values, full.values)
         for se, sf in zip(early.slices, full.slices):
             assert sf.limit != "clip" and sf.target is None
+            # proven values and counterexamples of the two runs never contradict each other
+            assert sf.v_hi is None or se.v_lo <= sf.v_hi
+            assert se.v_hi is None or sf.v_lo <= se.v_hi
             if se.limit == "clip":
-                assert se.v_hi is None and se.v_lo == se.target and se.value < se.v_lo
-                assert sf.v_lo >= se.value  # the full bracket would have been clipped to the same value
-            else:  # no target, or one refuted: the very bracket of the full run
+                assert se.v_lo == se.target and se.value <= se.v_lo
+            elif se.target is not None:  # refuted target: bracketed below it
+                assert se.v_hi < se.target and se.v_hi - se.v_lo <= d
+            else:  # no target: the very bracket of the full run
                 assert (se.v_lo, se.v_hi, se.limit) == (sf.v_lo, sf.v_hi, sf.limit), (name, se, sf)
     k1 = direct["K1"].slices
     assert [s.limit for s in k1].count("clip") >= 1 and any(s.target is not None and s.limit != "clip" for s in k1)
@@ -244,14 +249,15 @@ def test_resume_refuses_a_different_scenario(tmp_path):
 
 
 def test_parallel_equals_serial():
-    # one controller, two workers: slices start before their predecessors finish (older targets)
-    settings = EnvelopeSettings(slices=4, delta=0.01, theta_max=0.5)
+    settings = EnvelopeSettings(slices=4, delta=0.01, theta_max=0.5, clip_early=False)
     serial = compute_envelope(SYSTEM, BARRIER, [K1], settings, progress=False)
     parallel = compute_envelope(SYSTEM, BARRIER, [K1], settings, progress=False, jobs=2)
     assert np.array_equal(serial["K1"].values, parallel["K1"].values)
-    full = compute_envelope(SYSTEM, BARRIER, [K1], replace(settings, clip_early=False), progress=False, jobs=2)
-    assert np.array_equal(serial["K1"].values, full["K1"].values)
-    assert "clip" in [s.limit for s in serial["K1"].slices]
+    # early clip, one controller, two workers: slices start before their predecessors finish
+    # (older, higher targets): the values stay within delta
+    early = compute_envelope(SYSTEM, BARRIER, [K1], replace(settings, clip_early=True), progress=False, jobs=2)
+    assert np.all(np.abs(early["K1"].values - serial["K1"].values) <= settings.delta + 1e-12)
+    assert "clip" in [s.limit for s in early["K1"].slices]
 
 
 def _drop(directory, names):
@@ -290,5 +296,5 @@ def test_resume_with_early_clip_loses_no_finished_slice(tmp_path):
     (full / "run.json").write_text(json.dumps(stamp))
     _drop(full, ["K1-0004.json", "K1-0005.json", "K1-0006.json"])
     continued = compute_envelope(sc.system, sc.barrier, k1, settings, out_dir=full, progress=False)
-    assert np.array_equal(continued["K1"].values, ref["K1"].values)
+    assert np.all(np.abs(continued["K1"].values - ref["K1"].values) <= settings.delta + 1e-12)
     assert "clip" in [s.limit for s in continued["K1"].slices][3:]

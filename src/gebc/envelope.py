@@ -6,25 +6,23 @@ conditions of Theorem 1: B >= 0, y1 >= 0 (the forward-invariance cap) and y2 >= 
 monotone clip V_n = min(V_n, V_{n-1}) is applied at the end.
 
 Early clip (``EnvelopeSettings.clip_early``, the default). Precision above the clipped value is
-thrown away by the clip, so a slice whose controller's earlier slices are finished first tries
-to prove only the target ``P + delta``, where P (``clip_value``) is the smallest proven v_lo
-among those finished predecessors (P >= V_{n-1}). If that single proof succeeds the slice is
-done (limit ``clip``, v_lo = target) and the clip gives it the value V_{n-1}; otherwise (a
-counterexample below the target, or no proof within the budget) the slice is bracketed below
-its cap exactly as with ``clip_early=False``. The clipped values are the same as the full
-brackets' for every schedule: a full bracket ends with v_lo >= min(own limit, cap) - delta, so
-when the target is proven it ends at or above P >= V_{n-1} and the clip gives V_{n-1} too (the
-only exception: a full bracket that would have run out of budget or stalled on boxes narrower
-than ``box_width``, where early clip's value is the larger one, and still proven). The + delta
-is what makes the values independent of which predecessors had finished when a slice started:
-with V_{n-1} itself as the target the values would agree only within delta.
+thrown away by the clip, so a slice whose controller's earlier slices are finished is asked first
+only for its target P (``clip_value``): the smallest proven v_lo among those finished
+predecessors, an upper bound of V_{n-1}. (a) If |Omega| <= P is proven on the slice, the slice is
+done (limit ``clip``, v_lo = P) and the clip gives it V_{n-1}. (b) Otherwise the same branch and
+bound goes on as the slice's bracket below P (with Algorithm 1: its bisection from P, the
+paper's own start). The clipped values stay within delta of the full brackets': by induction,
+both lie in [m_n - delta, m_n] where m_n is the smallest true limit (with the cap) of slices
+1..n (exceptions, for both: a bracket out of budget or stalled on boxes narrower than
+``box_width``, an Inconclusive query of Algorithm 1). Soundness is unchanged: every v_lo is
+proven on its own slice.
 
-Slices are still independent tasks (any number of processes, a Dask cluster, resume): slices
-are handed out per controller in theta order, the next slice of the controller with the fewest
+Slices are still independent tasks (any number of processes, a Dask cluster, resume): they are
+handed out per controller in theta order, the next slice of the controller with the fewest
 running slices first, each with the P known at that moment. With at least as many controllers
-as workers every slice sees all its predecessors; otherwise some start with an older, higher P
-(a weaker target, more work, the same values). Raw records of clip slices (v_lo = target,
-boxes) can therefore depend on the schedule; the envelope does not.
+as workers almost every slice starts with all its predecessors finished (then the run is
+deterministic); otherwise some start with an older, higher P: more work, and values that can
+differ from another schedule's within delta.
 """
 
 from __future__ import annotations
@@ -62,10 +60,10 @@ class EnvelopeSettings:
     ``theta_max``: physical attitude limit (default: the safe-set boundary acos(1 - D));
     ``v_max``: physical rate limit (rad/s); ``grid``: Proposition 2 decomposition of each
     Algorithm 1 query into (theta pieces, |Omega| pieces); ``max_boxes``: budget per query or
-    per slice (the early clip's target proof has its own); ``box_width``: boxes narrower than
-    this are not split further; ``clip_early``: prove only what the monotone clip keeps (see
-    the module docstring; the same clipped values), ``False``: bracket every slice's own limit
-    (the raw per-slice limits, ``gebc envelope --full-brackets``).
+    per slice; ``box_width``: boxes narrower than this are not split further; ``clip_early``:
+    prove only what the monotone clip keeps (see the module docstring; clipped values within
+    delta of the full brackets'), ``False``: bracket every slice's own limit (the raw per-slice
+    limits, ``gebc envelope --full-brackets``).
     """
 
     slices: int = 40
@@ -150,9 +148,10 @@ def bracket_slice(cond: CompiledCondition, theta_lo: float, theta_hi: float, v_t
     unless the budget ran out. ``v_hi`` is None when nothing fails below ``v_top`` (then
     v_lo >= v_top - delta).
 
-    ``exact=True`` (the early clip's target proof): prove |Omega| <= v_top itself. It does not
-    stop within delta of v_top, only when every box is proven up to v_top (then v_lo = v_top),
-    at the first counterexample below v_top (returned as v_hi), or when the budget runs out.
+    ``exact=True`` (the early clip's target): prove |Omega| <= v_top itself, not only within
+    delta of it: until a counterexample below v_top turns up it stops only when every box is
+    proven up to v_top (then v_lo = v_top) or the budget runs out; after one, it brackets as
+    usual below v_top.
     """
     lo, hi = cond.initial_boxes(Region(theta_lo, theta_hi, 0.0, v_top))
     key = np.zeros(len(lo))
@@ -162,7 +161,7 @@ def bracket_slice(cond: CompiledCondition, theta_lo: float, theta_hi: float, v_t
     while True:
         ceiling = min(v_hi, v_top)
         v_lo = min(float(key.min()) if len(key) else ceiling, stuck, ceiling)
-        if (v_hi < v_top if exact else ceiling - v_lo <= delta) or not len(key) or boxes >= max_boxes:
+        if (ceiling - v_lo <= delta and (v_hi < v_top or not exact)) or not len(key) or boxes >= max_boxes:
             break
         if len(key) > batch_size:
             take = np.argpartition(key, batch_size - 1)[:batch_size]
@@ -197,18 +196,13 @@ def bracket_slice(cond: CompiledCondition, theta_lo: float, theta_hi: float, v_t
     return v_lo, (None if math.isinf(v_hi) else v_hi), boxes, witness
 
 
-#: the early clip's target is P + delta * TARGET_MARGIN: the margin covers the rounding of the
-#: bracket's own stopping test (ceiling - v_lo <= delta in floats)
-TARGET_MARGIN = 1 + 1e-6
-
-
 def decide_slice(conditions: Conditions, rc: CompiledCondition, settings: EnvelopeSettings, index: int, clip_value: float | None = None) -> SliceResult:
     """Decide slice ``index`` (1-based) with the configured algorithm; raw values, no clip.
 
     ``clip_value`` (early clip): an upper bound P of the clipped value V_{n-1} of the slice
-    before, the smallest proven v_lo among finished predecessors. The slice first tries to prove
-    only ``P + delta`` (one branch and bound, or one Algorithm 1 query); proven: limit ``clip``.
-    Refuted or undecided: the full decision below the cap, as without ``clip_value``.
+    before, the smallest proven v_lo among finished predecessors. Below the slice's own cap and
+    v_max it is the slice's target: proven, limit ``clip`` (v_lo = P); refuted, the slice is
+    bracketed below P (Algorithm 1: bisected from P) instead of below its cap.
     """
     edges = settings.slice_edges(conditions.barrier)
     a, b = float(edges[index - 1]), float(edges[index])
@@ -217,32 +211,22 @@ def decide_slice(conditions: Conditions, rc: CompiledCondition, settings: Envelo
     if not barrier_holds(conditions.barrier, b):
         return SliceResult(index, a, b, 0.0, 0.0, cap_lo, "barrier", 0, time.perf_counter() - start)
     v_top = min(settings.v_max, cap_lo)
-    target = None if clip_value is None else clip_value + settings.delta * TARGET_MARGIN
-    if target is not None and not target < v_top:
-        target = None  # nothing to gain: the bracket below the cap ends within delta of it anyway
-    boxes = queries = inconclusive = 0
-    if target is not None:
-        if settings.algorithm == "direct":
-            reached, _, boxes, _ = bracket_slice(rc, a, b, target, settings.delta, max_boxes=settings.max_boxes, box_width=settings.box_width, exact=True)
-            done = reached >= target  # every box proven up to the target, no counterexample below it
-        else:
-            proof, boxes = check_region(conditions, rc, Region(a, b, 0.0, target), settings)
-            done = proof.status is Status.VERIFIED
-            inconclusive = int(proof.status is Status.INCONCLUSIVE)
-        queries = 1
-        if done:
-            return SliceResult(index, a, b, target, None, cap_lo, "clip", boxes, time.perf_counter() - start, queries, 0, None, target=target)
+    target = clip_value if clip_value is not None and clip_value < v_top else None
+    top = v_top if target is None else target
     if settings.algorithm == "direct":
-        v_lo, v_hi, n, witness = bracket_slice(rc, a, b, v_top, settings.delta, max_boxes=settings.max_boxes, box_width=settings.box_width)
-        q, unsure = 1, 0
+        v_lo, v_hi, boxes, witness = bracket_slice(rc, a, b, top, settings.delta, max_boxes=settings.max_boxes, box_width=settings.box_width,
+                                                   exact=target is not None)
+        queries, inconclusive = 1, 0
     else:
-        v_lo, v_hi, n, witness, q, unsure = bisect_slice(conditions, rc, a, b, v_top, settings)
-    boxes, queries, inconclusive = boxes + n, queries + q, inconclusive + unsure
-    if v_hi is None and v_top - v_lo <= settings.delta * (1 + 1e-9):
+        v_lo, v_hi, boxes, witness, queries, inconclusive = bisect_slice(conditions, rc, a, b, top, settings)
+    if target is not None and v_lo >= target:
+        # the target is proven: the clip gives this slice its predecessor's value
+        limit = "clip"
+    elif target is None and v_hi is None and v_top - v_lo <= settings.delta * (1 + 1e-9):
         # nothing fails below the cap (or v_max) by more than delta: that limit binds
         limit = "cap" if cap_lo <= settings.v_max else "v_max"
     elif settings.algorithm == "paper":
-        limit = "y2" if unsure == 0 else "inconclusive"
+        limit = "y2" if inconclusive == 0 else "inconclusive"
     else:
         limit = "y2" if v_hi is not None and v_hi - v_lo <= settings.delta * (1 + 1e-9) else "budget"
     return SliceResult(index, a, b, float(v_lo), v_hi, cap_lo, limit, boxes, time.perf_counter() - start, queries, inconclusive,

@@ -47,16 +47,15 @@ class SliceResult:
     before the bracket reached delta), ``barrier`` (B < 0 on the slice: nothing certified) or
     ``clip``.
 
-    ``clip`` (early clip, the default): the slice was first asked to prove only its ``target``
-    -- the smallest proven v_lo among its controller's finished predecessors, plus delta -- and
-    proved it: ``v_lo = target``, ``v_hi = None``, and the slice's own limit lies somewhere
-    above v_lo, not bracketed (``clip_early=False`` brackets it). Its ``value`` is then its
-    predecessor's, exactly what a full bracket would have given: a full bracket ends within
-    delta of the slice's own limit, so at or above target - delta, at or above the
-    predecessor's value. A target that was refuted (or not proven within the budget) is kept in
-    ``target`` and the slice is bracketed below its cap as without early clip; ``target`` is
-    ``None`` when the slice had none (full brackets, the first slice, or predecessor + delta at
-    or above the slice's own cap or v_max). ``boxes`` and ``seconds`` include the target attempt.
+    ``clip`` (early clip, the default): the slice was asked first only for its ``target`` -- the
+    smallest proven v_lo among its controller's finished predecessors, an upper bound of the
+    predecessor's clipped value -- and proved it: ``v_lo = target``, ``v_hi`` is ``None`` (or a
+    counterexample at or above the target), and the slice's own limit lies somewhere above
+    v_lo, not bracketed (``clip_early=False`` brackets it). Its ``value`` is the predecessor's.
+    A slice whose target was refuted keeps it in ``target`` and holds its bracket below the
+    target (``v_hi < target``, limit ``y2``); ``target`` is ``None`` when the slice had none
+    (full brackets, no finished predecessor, or a target at or above the slice's cap or v_max),
+    and then the bracket is below the cap as without early clip.
 
     ``value`` is the envelope after the monotone clip V_n = min(v_lo, V_{n-1}), V_0 = v_max.
     """
@@ -152,7 +151,7 @@ class EnvelopeResult:
             lines.append(f"{e.name}: certified area {m.area:.4f} rad^2/s ({m.cap_ratio:.1%} of the area under the cap), V = {at}; "
                          f"the cap binds {binds}")
         if any(s.limit == "clip" for e in self.envelopes for s in e.slices):
-            lines.append("clip: the slice proved its predecessor's value + delta and takes the predecessor's value; its own limit is higher and "
+            lines.append("clip: the slice proved the value of an earlier slice and takes its predecessor's; its own limit is higher and "
                          "was not bracketed (widest bracket counts the other slices; gebc envelope --full-brackets brackets every slice)")
         return "\n".join(lines)
 
