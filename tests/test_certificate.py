@@ -411,3 +411,26 @@ def test_cli_rejects_a_forged_certificate(tmp_path):
     assert r.exit_code == 1 and "REJECTED" in r.output and "is not y2" in r.output, r.output
     r = runner.invoke(app, ["check-certificate", str(tmp_path / "c.json")])
     assert r.exit_code == 0 and "rebuilt from controller 'K1'" in r.output, r.output
+
+
+def test_checking_runs_none_of_the_provers_arithmetic(monkeypatch):
+    """The rebuild uses the model code only: with gebc's interval arithmetic, gradients,
+    evaluator and prover made to fail, a certificate still checks (and a forgery still fails)."""
+    import gebc.evaluators
+    import gebc.gradients
+    import gebc.intervals
+    import gebc.prover
+
+    cert = scenario_certificate(Region(0.0, 0.05, 0.0, 1.5), "Verified")
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("the checker ran gebc's own arithmetic")
+
+    for module, names in ((gebc.intervals, ("add", "sub", "mul", "div", "sin", "cos", "sqrt")), (gebc.gradients, ("add", "mul")),
+                          (gebc.prover, ("prove", "compile_condition")), (gebc.prover.QuadraticCondition, ("try_compile",))):
+        for name in names:
+            if hasattr(module, name):
+                monkeypatch.setattr(module, name, forbidden)
+    monkeypatch.setattr(gebc.evaluators.Program, "__init__", forbidden)
+    assert check_certificate(cert).ok
+    assert not check_certificate(_forge_easier(cert)).ok
