@@ -119,6 +119,52 @@ class Conditions:
         a = y2.subs({u: 0 for u in COMMAND})
         return a, b
 
+    def speed_rate(self, theta: sp.Expr, xi: sp.Matrix, u: sp.Matrix, speed: sp.Expr, *,
+                   disturbance: sp.Matrix | None = None) -> sp.Expr:
+        """``d|Omega|/dt = Omega . Omegadot / |Omega| = u . Omegadot`` at ``Omega = speed u``
+        (unit ``u``, ``speed > 0``), the LARGEST over the uncertainty set unless an explicit
+        ``disturbance`` d is given (invariance of ``{|Omega| <= W(theta)}``, MATH.md).
+
+        The disturbance enters as ``u . d``; its largest value over the set is
+        ``-min_d (-u . d) = -worst_case(1, u)``: the barrier's worst case ``min_d (-s xi . d)``
+        (unit ``xi``) read with ``s = 1`` and ``xi = u``, so box ``sum_i b_i |u_i|``, ball ``r``,
+        vector ``u . d`` -- the same closed form, not a second one.
+        """
+        R = rodrigues(sp.cos(theta), sp.sin(theta), xi)
+        nominal = (u.T * self.angular_acceleration(R, speed * u))[0]
+        if disturbance is None:
+            push = -self.system.uncertainty.worst_case(sp.Integer(1), u)
+        else:
+            push = (u.T * disturbance)[0]
+        return nominal + push
+
+    def radial_acceleration(self, theta: sp.Expr, xi: sp.Matrix, Omega: sp.Matrix, xi_dot_omega: sp.Expr, perp_sq: sp.Expr, *,
+                            disturbance: sp.Matrix | None = None) -> sp.Expr:
+        """``theta'' = d/dt (xi . Omega)`` for theta > 0, the LARGEST over the uncertainty set
+        unless an explicit ``disturbance`` is given; ``xi_dot_omega = xi . Omega`` and
+        ``perp_sq = |Omega|^2 - (xi . Omega)^2`` in the caller's coordinates.
+
+        Derived from this definition's Bdot and Bddot: ``B = D - 1 + cos theta`` gives
+        ``Bdot = -sin(theta) theta'`` and ``Bddot = -cos(theta) theta'^2 - sin(theta) theta''``, so
+        ``theta'' = -(Bddot + cos(theta) theta'^2) / sin(theta)``; the smallest Bddot over the set
+        (its worst case) is the largest theta''. The result is
+        ``(1 + cos theta) / (2 sin theta) perp_sq + xi . Omegadot (+ the disturbance's push)``.
+        """
+        c, s = sp.cos(theta), sp.sin(theta)
+        w_sq, q = sp.Symbol("_omega_sq", real=True), sp.Symbol("_xi_dot_omega", real=True)
+        bddot = self.expressions(theta, xi, Omega, w_sq, q, disturbance=disturbance)["Bddot"]
+        total = bddot + c * q**2
+        # the terms in |Omega|^2 and theta'^2 combine exactly into a multiple of perp_sq; the
+        # others carry the factor sin(theta), which cancels term by term
+        kinematic = sum((t for t in sp.Add.make_args(total) if t.has(w_sq, q)), sp.Integer(0))
+        rest = total - kinematic
+        p_sq = sp.Symbol("_perp_sq", real=True)
+        kinematic = sp.expand(sp.expand(kinematic).subs(w_sq, p_sq + q**2))
+        if kinematic.has(q):
+            raise ValueError("theta'' did not reduce to the perpendicular rate")  # pragma: no cover
+        out = -kinematic.subs(p_sq, perp_sq) / s - sum((t / s for t in sp.Add.make_args(rest)), sp.Integer(0))
+        return out.subs(q, xi_dot_omega)
+
     def gradient(self) -> sp.Matrix:
         """``g`` with ``Bdot = g . Omega`` (body-frame gradient of B): the direction the
         worst-case disturbance pushes against."""

@@ -41,6 +41,8 @@ from .model import finite_number
 _T, _P, _A = sp.symbols("theta polar azimuth", real=True)
 _R, _PW, _AW = sp.symbols("r polar_w azimuth_w", real=True)
 _W = sp.symbols("w1:4", real=True)
+#: The generic chart's variables, in order: theta, the direction of xi, r, the direction of Omega.
+GENERIC_VARIABLES: tuple[sp.Symbol, ...] = (_T, _P, _A, _R, _PW, _AW)
 
 
 class Status(str, Enum):
@@ -167,11 +169,18 @@ class GenericCondition(CompiledCondition):
     dim = 6
     coordinates = ("theta", "polar", "azimuth", "r", "polar_w", "azimuth_w")
 
-    def __init__(self, conditions: Conditions, name: str):
+    def __init__(self, conditions: Conditions, name: str, expression: sp.Expr | None = None):
+        """``conditions[name]`` over the chart, or (``expression``) any expression over the six
+        chart variables :data:`GENERIC_VARIABLES` built by the caller from the same definition
+        (e.g. an invariance obligation, :mod:`gebc.invariance`); ``name`` then labels it."""
         self.conditions, self.name = conditions, name
-        xi = sp.Matrix(unit_vector(_P, _A, sp.sin, sp.cos))
-        w = sp.Matrix(unit_vector(_PW, _AW, sp.sin, sp.cos))
-        self.expression = conditions.expressions(_T, xi, _R * w, _R**2)[name]
+        if expression is None:
+            xi = sp.Matrix(unit_vector(_P, _A, sp.sin, sp.cos))
+            w = sp.Matrix(unit_vector(_PW, _AW, sp.sin, sp.cos))
+            expression = conditions.expressions(_T, xi, _R * w, _R**2)[name]
+        elif not expression.free_symbols <= set(GENERIC_VARIABLES):
+            raise ValueError(f"expression has symbols {sorted(map(str, expression.free_symbols - set(GENERIC_VARIABLES)))} outside the chart {GENERIC_VARIABLES}")
+        self.expression = expression
         self.variables = (_T, _P, _A, _R, _PW, _AW)
         self.point_program = Program([self.expression], self.variables)
 
