@@ -434,3 +434,21 @@ def test_checking_runs_none_of_the_provers_arithmetic(monkeypatch):
     monkeypatch.setattr(gebc.evaluators.Program, "__init__", forbidden)
     assert check_certificate(cert).ok
     assert not check_certificate(_forge_easier(cert)).ok
+
+
+def test_registered_rebuilder_for_other_conditions(monkeypatch):
+    """A condition beyond B..y2 is checked only through a registered rebuilder."""
+    import gebc.certificate as checker
+
+    cert = scenario_certificate(Region(0.0, 0.05, 0.0, 1.5), "Verified")
+    scaled = copy.deepcopy(cert)  # 2 y2 >= 0, with M, g, c0 and every mu doubled: a valid certificate
+    scaled["condition"] = "scaled-y2"
+    scaled["expression"] = sp.srepr(2 * sp.sympify(cert["expression"]))
+    q = scaled["quadratic"]
+    q["M"], q["g"], q["c0"] = ([sp.srepr(2 * sp.sympify(e)) for e in q["M"]], [sp.srepr(2 * sp.sympify(e)) for e in q["g"]], sp.srepr(2 * sp.sympify(q["c0"])))
+    scaled["leaves"]["mu"] = [2 * m for m in scaled["leaves"]["mu"]]
+    assert "cannot rebuild" in check_certificate(scaled).message
+    monkeypatch.setitem(checker.CONDITION_REBUILDERS, "scaled-", lambda c, d: 2 * checker.chart_expression(c, "y2", d["mode"]))
+    assert check_certificate(scaled).ok
+    monkeypatch.setitem(checker.CONDITION_REBUILDERS, "scaled-", lambda c, d: 3 * checker.chart_expression(c, "y2", d["mode"]))
+    assert "is not scaled-y2" in check_certificate(scaled).message

@@ -720,6 +720,22 @@ def chart_expression(conditions: Any, condition: str, mode: str) -> sp.Expr:
     return conditions.expressions(t, xi, r * _unit(pw, aw), r**2)[condition]
 
 
+#: Rebuilders of conditions other than B..y2, by prefix of the certificate's ``condition``:
+#: ``f(conditions, certificate) -> expression`` over the certificate's chart, from what the
+#: certificate records (e.g. a module proving invariance obligations registers
+#: ``"invariance-"`` with a function reading its own record). Unregistered names cannot be
+#: rebuilt, and their certificates fail.
+CONDITION_REBUILDERS: dict[str, Callable[[Any, dict], sp.Expr]] = {}
+
+
+def _rebuild(conditions: Any, data: dict, mode: str) -> sp.Expr:
+    condition = str(data.get("condition"))
+    for prefix, rebuild in CONDITION_REBUILDERS.items():
+        if condition.startswith(prefix):
+            return rebuild(conditions, data)
+    return chart_expression(conditions, condition, mode)
+
+
 def _same_expression(text: str, expression: sp.Expr, rebuilt: sp.Expr) -> bool:
     """The certificate's expression (srepr ``text``, parsed as ``expression``) is the rebuilt one:
     the same srepr, or (another SymPy's canonical form) a difference that expands to 0."""
@@ -739,7 +755,7 @@ def _rebuild_check(data: dict, expression: sp.Expr, mode: str, conditions: Any) 
             origin = f"controller {scenario.get('controller')!r} of the recorded scenario {scenario.get('name', '?')!r}"
         else:
             origin = f"controller {getattr(conditions.controller, 'name', '?')!r} of the given conditions"
-        rebuilt = chart_expression(conditions, condition, mode)
+        rebuilt = _rebuild(conditions, data, mode)
     except ValueError as err:
         return f"cannot rebuild the condition: {err}", ""
     if not _same_expression(str(data["expression"]), expression, rebuilt):
