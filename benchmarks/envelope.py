@@ -12,7 +12,9 @@ in one or more modes:
 Each measurement runs in a fresh Python process (so that peak memory is its own), and the
 1-minute load average of the machine is printed before and after it: on a shared machine compare
 times only at similar load, and alternate the modes (``--repeat``). ``clipped`` is the boxes
-spent in slices whose own bracket lies above the clipped value (precision the clip throws away);
+spent in slices whose value is not their own result: their own bracket lies above the clipped
+value (precision the clip throws away), or early clip decided them (limit ``clip``, what is left
+of that work);
 ``vs docs`` the largest difference to the committed ``docs/<example>/envelope.json`` values, and
 how many of the values are identical, when the settings are the committed ones (N = 40,
 delta = 1e-3, direct). ``--delta-table`` adds the gains-reordered reading at N = 20 and 40 and
@@ -78,7 +80,8 @@ def single(file: str, algorithm: str, mode: str, slices: int, delta: float, jobs
         "file": file, "algorithm": algorithm, "mode": mode, "slices": slices, "delta": delta, "jobs": jobs,
         "gebc": os.path.dirname(gebc.__file__), "wall": wall, "load": [load0, load1],
         "boxes": sum(s.boxes for s in slices_all),
-        "clipped_boxes": sum(s.boxes for s in slices_all if s.v_lo > s.value),
+        "clipped_boxes": sum(s.boxes for s in slices_all if s.v_lo > s.value or s.limit == "clip"),
+        "clip_boxes": sum(s.boxes for s in slices_all if s.limit == "clip"),
         "work_seconds": sum(s.seconds for s in slices_all),
         "peak_mb": max(own, kids), "peak_mb_parent": own, "peak_mb_worker": kids,
         "max_bracket": max([s.v_hi - s.v_lo for s in slices_all if s.v_hi is not None and s.limit != "clip"], default=0.0),

@@ -19,10 +19,11 @@ proven on its own slice.
 
 Slices are still independent tasks (any number of processes, a Dask cluster, resume): they are
 handed out per controller in theta order, the next slice of the controller with the fewest
-running slices first, each with the P known at that moment. With at least as many controllers
-as workers almost every slice starts with all its predecessors finished (then the run is
-deterministic); otherwise some start with an older, higher P: more work, and values that can
-differ from another schedule's within delta.
+running slices first, each with the P known at that moment. A slice that starts with all its
+predecessors finished is decided the same way by every run (serial runs, resumed runs); with more
+workers than controllers some slices start earlier, with an older, higher P: more work for them,
+and values that can differ from another schedule's within delta. A finished slice's file is
+valid whatever P it had, so a resumed run keeps every one.
 """
 
 from __future__ import annotations
