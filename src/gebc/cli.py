@@ -331,6 +331,61 @@ def plot_command(
     typer.echo(f"wrote {Path(stem).with_suffix('.png')} and {Path(stem).with_suffix('.svg')}")
 
 
+@app.command("invariant")
+def invariant_command(
+    scenario: Path = typer.Argument(..., help="scenario TOML file"),
+    envelope: Optional[Path] = typer.Option(None, help="certified envelope (envelope.json) of the scenario's controllers; default: [filter] envelope, else out/<scenario>/envelope.json"),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="output directory (default: out/<scenario>/invariant)"),
+    controller: Optional[str] = typer.Option(None, help="controller name (default: every controller)"),
+    coarsen: int = typer.Option(1, help="merge this many envelope slices into one piece of W"),
+    margin: float = typer.Option(0.25, help="margin (rad/s^2) the float search asks of every obligation before the proofs"),
+    grow: int = typer.Option(0, help="rounds of raising W's nodes towards the staircase after the first proof (each raise proven)"),
+    jobs: int = typer.Option(os.cpu_count() or 1, "--jobs", "-j", help="worker processes proving obligations in parallel"),
+    monte_carlo: int = typer.Option(100, "--monte-carlo", "-n", help="runs per start set of the validating simulation (0: none)"),
+    duration: float = typer.Option(1.0, help="simulated time per validating run (s)"),
+    certificates: bool = typer.Option(True, help="write one certificate per obligation (leaf boxes: tens of MB for a 40-slice set)"),
+    certificates_dir: Optional[Path] = typer.Option(None, help="where the certificates go (default: OUT/certificates)"),
+    progress: bool = typer.Option(True, help="print each round and proof"),
+) -> None:
+    """Certify a forward-invariant set S inside each controller's envelope: S = {theta <= theta_S,
+    |Omega| <= W(theta), xi.Omega <= m (theta_S - theta)}, every obligation proven; then fly the
+    closed loop from S and from the envelope with adversarial disturbances."""
+    from .conditions import Conditions
+    from .config import load_scenario
+    from .invariance import InvariantResult, InvariantSettings, certify_invariant, validate
+    from .results import EnvelopeResult, provenance
+    from .safety_filter import CertifiedRegion
+
+    try:
+        sc = load_scenario(scenario)
+        env_path = envelope or (Path(sc.filter.envelope) if sc.filter.envelope else Path("out") / scenario.stem / "envelope.json")
+        if not env_path.exists():
+            raise InputError("envelope", f"file {env_path} not found", f"compute it first: gebc envelope {scenario}")
+        env = EnvelopeResult.load(env_path)
+        settings = InvariantSettings(coarsen=coarsen, margin=margin, grow=grow)
+        out_dir = out or Path("out") / scenario.stem / "invariant"
+        record = {"name": sc.name, "path": str(scenario), **sc.source}
+        sets = []
+        for c in ([sc.controller(controller)] if controller else sc.controllers):
+            cond = Conditions(sc.system, c, sc.barrier)
+            region = CertifiedRegion.from_envelope(env, cond)
+            inv = certify_invariant(cond, region, settings, jobs=jobs, progress=progress)
+            if monte_carlo > 0 and inv.verified:
+                inv.validation = validate(inv, cond, region, runs=monte_carlo, duration=duration)
+            if certificates:
+                inv.save_certificates(certificates_dir or out_dir / "certificates", scenario={**record, "controller": c.name})
+            sets.append(inv)
+        result = InvariantResult(record, dict(env.barrier), sets, str(env_path), provenance())
+        path = result.save(out_dir)
+        result.plot(out_dir / "invariant")
+    except (GebcError, ValueError, OSError) as err:
+        _fail(err)
+        return
+    typer.echo(result.summary())
+    typer.echo(f"\nwrote {path}, {out_dir / 'invariant.png'}, {out_dir / 'invariant.svg'}" + (f", {certificates_dir or out_dir / 'certificates'}/" if certificates else ""))
+    raise typer.Exit(0 if all(s.verified for s in sets) else 1)
+
+
 def main() -> None:  # pragma: no cover
     app()
 
