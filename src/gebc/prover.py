@@ -285,16 +285,24 @@ class QuadraticCondition(CompiledCondition):
 
         def objective(mu: np.ndarray) -> np.ndarray:
             F = c0 - 0.25 * np.sum(beta**2 / (lam - mu[:, None]), axis=1)
-            return np.nan_to_num(F / -mu if shell is None else mu * shell**2 + F, nan=-np.inf)
+            value = F / -mu if shell is None else mu * shell**2 + F
+            return np.where(np.isnan(value), -np.inf, value)
 
         def search(top: np.ndarray) -> np.ndarray:
-            """Golden-section search of the unimodal objective over mu = top - exp(t)."""
+            """Golden-section search of the unimodal objective over mu = top - exp(t), one new
+            evaluation per step (t to ~1e-8 over the 41-wide log range: the multiplier only needs
+            to be good, the rigorous side checks whatever it is)."""
+            f = lambda t: objective(top - np.exp(t))
             a = np.full(len(c0), math.log(1e-10)) + np.log(scale)
             b = np.full(len(c0), math.log(1e8)) + np.log(scale)
-            for _ in range(80):
-                t1, t2 = b - ratio * (b - a), a + ratio * (b - a)
-                better = objective(top - np.exp(t1)) >= objective(top - np.exp(t2))
-                a, b = np.where(better, a, t1), np.where(better, t2, b)
+            c, d = b - ratio * (b - a), a + ratio * (b - a)
+            fc, fd = f(c), f(d)
+            for _ in range(45):
+                left = fc >= fd  # the maximum lies in [a, d]
+                a, b = np.where(left, a, c), np.where(left, d, b)
+                x = np.where(left, b - ratio * (b - a), a + ratio * (b - a))
+                fx = f(x)
+                c, d, fc, fd = np.where(left, x, d), np.where(left, c, x), np.where(left, fx, fd), np.where(left, fc, fx)
             return 0.5 * (a + b)
 
         with np.errstate(all="ignore"):
@@ -313,7 +321,7 @@ class QuadraticCondition(CompiledCondition):
             f_best = objective(top - np.exp(t_best))
             target = f_best - (0.5 if shell is not None else 1e-6) * np.maximum(f_best, 0.0)
             a, b = t_best, np.full(len(c0), math.log(1e8)) + np.log(scale)
-            for _ in range(50):
+            for _ in range(32):
                 t = 0.5 * (a + b)
                 ok = objective(top - np.exp(t)) >= target
                 a, b = np.where(ok, t, a), np.where(ok, b, t)

@@ -533,7 +533,7 @@ def step_response(conditions: Conditions, theta0: float = math.radians(20.0), ax
     start = InitialState(theta0, tuple(axis), (0.0, 0.0, 0.0))
     R0, W0 = explicit_starts([start])
     if dt is None:  # 4th order at dt * rate <= 0.5 resolves a step response well (times to dt)
-        dt = min(2e-3, 0.5 / max(fastest_rate(conditions), 1e-9))
+        dt = min(5e-3, 0.5 / max(fastest_rate(conditions), 1e-9))
     run = simulate_batch(conditions, R0, W0, SimulationSettings(duration=duration, dt=dt, disturbance="none", keep=1), monitor=False)
     tr = run.trajectories
     theta, t = tr.theta[0], tr.t
