@@ -43,16 +43,26 @@ def _require_backend(backend: str, field: str = "--backend") -> None:
     require(_BACKEND_DEPENDENCY[backend], field)
 
 
-def _check_envelope_options(jobs: int, scheduler: str | None, settings) -> None:
+def _check_envelope_options(jobs: int, scheduler: str | None, settings, cluster: str | None = None) -> str | None:
     """Every option of ``gebc envelope`` that the settings do not validate themselves, checked
-    before any work (no output directory, no resume, no progress bar on bad input)."""
-    from .optional import require
+    before any work (no output directory, no resume, no progress bar on bad input). Returns the
+    cluster to run on (``compute_envelope``'s ``scheduler``): the address, ``local[:N]``, or None."""
+    from .parallel import check_scheduler, local_cluster_size
 
-    if scheduler is None and (isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1):
+    if scheduler is not None and cluster is not None:
+        raise InputError("--cluster", "--cluster and --scheduler are mutually exclusive",
+                         "give --cluster local:N to start a local Dask cluster, or --scheduler ADDRESS to use a running one")
+    if scheduler is not None and local_cluster_size(scheduler) is not None:
+        raise InputError("--scheduler", f"{scheduler!r} is a local cluster, not a scheduler address", f"use --cluster {scheduler}")
+    if cluster is not None and local_cluster_size(cluster) is None:
+        raise InputError("--cluster", f"expected local or local:N, got {cluster!r}", "a running cluster is given by --scheduler ADDRESS")
+    spec = scheduler if scheduler is not None else cluster
+    if spec is None and (isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1):
         raise InputError("--jobs", f"must be a positive integer, got {jobs!r}", "give --jobs 1 or more (default: every core)")
-    if scheduler is not None:
-        require("dask", "--scheduler")
+    if spec is not None:
+        check_scheduler(spec)
     _require_backend(settings.backend)
+    return spec
 
 
 @contextlib.contextmanager
@@ -92,7 +102,8 @@ def envelope(
     slices: Optional[int] = typer.Option(None, help="number of theta slices N"),
     delta: Optional[float] = typer.Option(None, help="precision on |Omega| (rad/s)"),
     jobs: int = typer.Option(os.cpu_count() or 1, "--jobs", "-j", help="worker processes deciding slices in parallel (default: every core)"),
-    scheduler: Optional[str] = typer.Option(None, help="Dask scheduler address, to run slices on a cluster"),
+    scheduler: Optional[str] = typer.Option(None, help="Dask scheduler address (tcp://host:8786), to run slices on a running cluster"),
+    cluster: Optional[str] = typer.Option(None, help="run slices on a local Dask cluster started for this run: local (a worker per core) or local:N (N worker processes)"),
     backend: Optional[str] = typer.Option(None, help="decider of Algorithm 1's queries: gebc (default), z3, dreal or codac"),
     dump_queries: Optional[Path] = typer.Option(None, help="write every Algorithm 1 query here as a dReal-dialect SMT-LIB2 file"),
     full_brackets: bool = typer.Option(False, "--full-brackets", help="bracket every slice's own limit within delta (the raw per-slice limits); default: early clip, a slice only proves what the monotone clip keeps (same envelope, less work)"),
@@ -112,9 +123,9 @@ def envelope(
                                      "dump_queries": None if dump_queries is None else str(dump_queries),
                                      "clip_early": False if full_brackets else None}.items() if v is not None}
         settings = replace(sc.settings, **changes) if changes else sc.settings
-        _check_envelope_options(jobs, scheduler, settings)
+        on = _check_envelope_options(jobs, scheduler, settings, cluster)
         with _workers_stop_on_interrupt():
-            result = compute_envelope(sc.system, sc.barrier, sc.controllers, settings, out_dir=out_dir, jobs=jobs, scheduler=scheduler,
+            result = compute_envelope(sc.system, sc.barrier, sc.controllers, settings, out_dir=out_dir, jobs=jobs, scheduler=on,
                                       progress=progress, scenario={"name": sc.name, "path": str(scenario), **sc.source})
     except (GebcError, ValueError, OSError) as err:
         _fail(err)

@@ -28,10 +28,14 @@ valid whatever P it had, so a resumed run keeps every one.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
+import pickle
+import threading
 import time
+from collections import OrderedDict
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal, Sequence
@@ -45,7 +49,7 @@ from .evaluators import Program
 from .intervals import Interval
 from .controllers import Controller
 from .model import AttitudeSystem, Barrier, finite_number
-from .parallel import run_dynamic
+from .parallel import check_scheduler, run_dynamic
 from .prover import CompiledCondition, Region, Status, Witness, compile_condition, prove, split, split_axis
 from .results import ControllerEnvelope, EnvelopeResult, SliceResult, atomic_write
 
@@ -309,7 +313,11 @@ def apply_monotone_clip(slices: list[SliceResult], v_max: float) -> None:
 
 @dataclass
 class EnvelopeJob:
-    """Everything one controller's slices need; compiled once, shared by forked workers."""
+    """Everything one controller's slices need; compiled once, shared by forked workers.
+
+    A Dask cluster gets it as a :class:`PackedJob` (:meth:`packed`) instead: its bytes, pickled
+    once, travel with every task, and each worker process unpickles them once.
+    """
 
     conditions: Conditions
     settings: EnvelopeSettings
@@ -317,11 +325,62 @@ class EnvelopeJob:
     def __post_init__(self) -> None:
         self.compiled = compile_condition(self.conditions, "y2")
 
+    def __getstate__(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if k != "_packed"}
+
+    def packed(self) -> "PackedJob":
+        """This job as a :class:`PackedJob`, serialized on the first call only."""
+        packed = self.__dict__.get("_packed")
+        if packed is None:
+            try:
+                import cloudpickle as pickler  # user controllers may be lambdas
+            except ImportError:  # pragma: no cover - cloudpickle comes with dask
+                import pickle as pickler
+            payload = pickler.dumps((self.conditions, self.settings, self.compiled))
+            packed = self._packed = PackedJob(hashlib.sha256(payload).hexdigest(), payload)
+        return packed
+
+
+@dataclass(frozen=True)
+class PackedJob:
+    """An :class:`EnvelopeJob` as bytes (conditions, settings and the compiled condition) and
+    their SHA-256, for a Dask cluster: its scheduler unpickles and re-pickles every task's
+    arguments, which for bytes is a copy, and a worker unpickles the job once (:meth:`load`,
+    cached per process by digest) however many slices it decides. Measured on the paper's
+    scenario (two local workers): 11 kB per task; through the cluster 2.9 ms per task, against
+    7.2 ms for the EnvelopeJob itself (unpickled by the scheduler and by the worker each time,
+    4 ms each) and 2.6 ms for a trivial task; compiling the condition again would take 0.2-0.35 s."""
+
+    key: str
+    payload: bytes
+
+    def load(self) -> EnvelopeJob:
+        with _LOADED_LOCK:
+            job = _LOADED.get(self.key)
+            if job is not None:
+                _LOADED.move_to_end(self.key)
+                return job
+        conditions, settings, compiled = pickle.loads(self.payload)
+        job = EnvelopeJob.__new__(EnvelopeJob)
+        job.conditions, job.settings, job.compiled, job._packed = conditions, settings, compiled, self
+        with _LOADED_LOCK:
+            _LOADED[self.key] = job
+            while len(_LOADED) > _LOADED_MAX:
+                _LOADED.popitem(last=False)
+        return job
+
 
 _JOBS: dict[str, EnvelopeJob] = {}
+#: a Dask worker's unpickled jobs, by digest (the most recently used few: workers outlive runs)
+_LOADED: "OrderedDict[str, EnvelopeJob]" = OrderedDict()
+_LOADED_LOCK = threading.Lock()
+_LOADED_MAX = 16
 
 
-def _slice_task(name: str, index: int, clip_value: float | None = None, job: EnvelopeJob | None = None) -> SliceResult:
+def _slice_task(name: str, index: int, clip_value: float | None = None, job: EnvelopeJob | PackedJob | None = None) -> SliceResult:
+    """Decide one slice: of ``_JOBS[name]`` (inherited by forked workers) or of ``job``."""
+    if isinstance(job, PackedJob):
+        job = job.load()
     job = job if job is not None else _JOBS[name]
     return decide_slice(job.conditions, job.compiled, job.settings, index, clip_value)
 
@@ -367,17 +426,22 @@ def compute_envelope(
     progress: bool = True,
     scenario: dict | None = None,
 ) -> EnvelopeResult:
-    """Safe flight envelopes of ``controllers``, one slice at a time, in parallel if ``jobs > 1``.
+    """Safe flight envelopes of ``controllers``, one slice at a time, in parallel if ``jobs > 1``
+    (local processes) or on a Dask cluster: ``scheduler`` is a scheduler address or
+    ``"local[:N]"`` (see :mod:`gebc.parallel`; ``jobs`` is then unused).
 
     With ``out_dir`` every finished slice is written to ``out_dir/slices/`` at once, and a run
     started again with the same ``out_dir`` (and the same scenario and settings) resumes from
-    the finished slices; ``envelope.json`` and ``envelope.csv`` are written at the end.
+    the finished slices, whichever backend wrote them; ``envelope.json`` and ``envelope.csv`` are
+    written at the end.
     """
     from tqdm.auto import tqdm
 
     names = [c.name for c in controllers]
     if len(set(names)) != len(names):
         raise InputError("controllers", f"controller names must be unique, got {names}")
+    if scheduler is not None:
+        check_scheduler(scheduler)
     scenario = scenario or {}
     fingerprint = json.dumps({"scenario": scenario, "settings": settings.as_dict(), "controllers": [(c.name, c.output, c.parameters) for c in controllers],
                               "system": [system.J, system.uncertainty.kind, system.uncertainty.values],
@@ -405,7 +469,11 @@ def compute_envelope(
     for c in controllers:
         _JOBS[c.name] = EnvelopeJob(Conditions(system, c, barrier), settings)
     queue = SliceQueue(names, settings.slices, done, settings.clip_early)
-    next_task = queue.next if scheduler is None else lambda: (None if (t := queue.next()) is None else (*t, _JOBS[t[0]]))
+    if scheduler is None:
+        next_task = queue.next
+    else:  # a cluster: each task takes its job along, packed (see PackedJob)
+        packed = {name: _JOBS[name].packed() for name in names}
+        next_task = lambda: None if (t := queue.next()) is None else (*t, packed[t[0]])  # noqa: E731
     bar = tqdm(total=len(names) * settings.slices, initial=len(done), desc="slices", unit="slice", disable=not progress)
     try:
         for args, result in run_dynamic(_slice_task, next_task, jobs=jobs, scheduler=scheduler):

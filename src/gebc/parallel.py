@@ -2,15 +2,25 @@
 
 Tasks are ``(function, args)`` pairs with module-level functions. Local processes are forked, so
 state prepared in the parent before :func:`run_tasks` (compiled conditions, closures) is
-inherited without pickling; a Dask cluster receives the arguments by cloudpickle instead.
+inherited without pickling; a Dask cluster receives the arguments by cloudpickle instead (and its
+scheduler unpickles and re-pickles every task: keep arguments small, see
+:class:`gebc.envelope.PackedJob`).
 
-:func:`run_tasks` takes every task up front; :func:`run_dynamic` asks for the next task only when
-a worker is free, after the results finished so far have been handed to the caller, so a task's
-arguments can depend on the results of earlier ones.
+:func:`run_dynamic` asks for the next task only when a worker is free, after the results finished
+so far have been handed to the caller, so a task's arguments can depend on the results of earlier
+ones; :func:`run_tasks` is the same loop over a list, every task submitted up front.
+
+``scheduler`` selects the cluster: the address of a running Dask scheduler (``tcp://host:8786``,
+``--scheduler``), or ``"local"`` / ``"local:N"`` (``--cluster``): a
+:class:`dask.distributed.LocalCluster` of N single-threaded worker processes (default N: every
+core), started for the run and closed after it. Its workers are spawned, not forked: a script
+that starts one needs the usual ``if __name__ == "__main__":`` guard. Results stream back as they
+finish, each exactly once, also when a worker dies mid-run (Dask runs its tasks again elsewhere).
 """
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 import threading
@@ -20,28 +30,55 @@ from typing import Any, Callable, Iterable, Iterator, Optional
 
 from .errors import InputError
 
+#: how often the Dask loop asks the scheduler for the cluster's thread count (workers come and go)
+_WIDTH_REFRESH_S = 1.0
+
 
 def run_tasks(function: Callable[..., Any], tasks: Iterable[tuple], *, jobs: int = 1, scheduler: str | None = None) -> Iterator[tuple[tuple, Any]]:
-    """Yield ``(args, function(*args))`` as tasks finish (any order).
+    """Yield ``(args, function(*args))`` as tasks finish (any order), every task submitted up front.
 
-    ``jobs``: local worker processes (1 = in this process). ``scheduler``: address of a Dask
-    scheduler (``tcp://host:8786``) to run on a cluster instead (needs ``gebc[distributed]``).
+    ``jobs``: local worker processes (1 = in this process). ``scheduler``: a Dask scheduler
+    address (``tcp://host:8786``) or ``"local[:N]"`` to run on a cluster instead (needs
+    ``gebc[distributed]``; ``jobs`` is then unused).
     """
     tasks = list(tasks)
+    if scheduler is None:
+        _check_jobs(jobs)
+        if len(tasks) <= 1:
+            jobs = 1
+    todo = iter(tasks)
+    yield from run_dynamic(function, lambda: next(todo, None), jobs=jobs, scheduler=scheduler, in_flight=max(1, len(tasks)))
+
+
+def run_dynamic(function: Callable[..., Any], next_task: Callable[[], Optional[tuple]], *, jobs: int = 1, scheduler: str | None = None,
+                in_flight: int | None = None) -> Iterator[tuple[tuple, Any]]:
+    """Yield ``(args, function(*args))`` as tasks finish, asking ``next_task()`` for the arguments
+    of the next task whenever a worker is free; ``None`` means there are no more tasks.
+
+    ``next_task`` is only called between results: every result yielded so far has been consumed
+    by the caller (a generator resumes only when asked for the next item), so it may read what
+    the caller recorded. At most ``in_flight`` tasks are submitted at once (default: ``jobs``; on
+    a Dask cluster: its thread count, followed as workers join or die). ``scheduler``: see
+    :func:`run_tasks`.
+    """
     if scheduler is not None:
-        yield from _run_dask(function, tasks, scheduler)
+        yield from _run_dask(function, next_task, scheduler, in_flight)
         return
-    if not isinstance(jobs, int) or jobs < 1:
-        raise InputError("jobs", f"must be a positive integer, got {jobs!r}")
-    if jobs == 1 or len(tasks) <= 1:
-        for args in tasks:
+    _check_jobs(jobs)
+    if jobs == 1:
+        while (args := next_task()) is not None:
             yield args, function(*args)
         return
+    limit = max(jobs, in_flight or 0)
     context = multiprocessing.get_context("fork")
     with ProcessPoolExecutor(max_workers=jobs, mp_context=context, initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
-        pending = {pool.submit(function, *args): args for args in tasks}
+        pending: dict = {}
         try:
-            while pending:
+            while True:
+                while len(pending) < limit and (args := next_task()) is not None:
+                    pending[pool.submit(function, *args)] = args
+                if not pending:
+                    return
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for future in done:
                     args = pending.pop(future)
@@ -50,6 +87,11 @@ def run_tasks(function: Callable[..., Any], tasks: Iterable[tuple], *, jobs: int
             for future in pending:
                 future.cancel()
             raise
+
+
+def _check_jobs(jobs: int) -> None:
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise InputError("jobs", f"must be a positive integer, got {jobs!r}")
 
 
 def _exit_with_parent(parent: int) -> None:
@@ -64,72 +106,101 @@ def _exit_with_parent(parent: int) -> None:
     threading.Thread(target=watch, daemon=True, name="gebc-parent-watch").start()
 
 
-def run_dynamic(function: Callable[..., Any], next_task: Callable[[], Optional[tuple]], *, jobs: int = 1, scheduler: str | None = None) -> Iterator[tuple[tuple, Any]]:
-    """Yield ``(args, function(*args))`` as tasks finish, asking ``next_task()`` for the arguments
-    of the next task whenever a worker is free; ``None`` means there are no more tasks.
+# --- Dask -------------------------------------------------------------------------------------
+def local_cluster_size(scheduler: str) -> int | None:
+    """Worker processes of a local cluster spec ``"local"`` / ``"local:N"`` (``"local"``: every
+    core); ``None`` when ``scheduler`` is a scheduler address. Raises :class:`InputError` naming
+    ``--cluster`` (a bad local spec) or ``--scheduler`` (an empty address)."""
+    if not isinstance(scheduler, str) or not scheduler.strip():
+        raise InputError("--scheduler", f"expected a Dask scheduler address, got {scheduler!r}",
+                         "give one such as tcp://127.0.0.1:8786, or --cluster local:N for a local cluster")
+    spec = scheduler.strip()
+    if spec == "local":
+        return os.cpu_count() or 1
+    if not spec.startswith("local:"):
+        return None
+    n = spec[len("local:"):]
+    if not n.isdigit() or int(n) < 1:
+        raise InputError("--cluster", f"expected local or local:N with N a positive number of worker processes, got {scheduler!r}",
+                         "e.g. --cluster local:4, or --cluster local for one worker per core")
+    return int(n)
 
-    ``next_task`` is only called between results: every result yielded so far has been consumed
-    by the caller (a generator resumes only when asked for the next item), so it may read what
-    the caller recorded. At most ``jobs`` tasks run at once (on a Dask cluster: its thread count).
+
+def check_scheduler(scheduler: str) -> int | None:
+    """Validate a ``scheduler`` value (see :func:`local_cluster_size`, whose result it returns)
+    and that Dask is installed (else the one-line :func:`gebc.optional.missing` error): before
+    any work."""
+    from .optional import require
+
+    workers = local_cluster_size(scheduler)
+    require("dask", "--scheduler" if workers is None else "--cluster")
+    return workers
+
+
+@contextlib.contextmanager
+def dask_client(scheduler: str) -> Iterator[Any]:
+    """A :class:`dask.distributed.Client` of the cluster ``scheduler`` names (an address, or
+    ``"local[:N]"``: a LocalCluster of N single-threaded worker processes, closed on exit)."""
+    workers = check_scheduler(scheduler)
+    from dask.distributed import Client, LocalCluster
+
+    if workers is None:
+        with Client(scheduler.strip()) as client:
+            yield client
+        return
+    # no dashboard; the scheduler's HTTP routes on a free port, not on the dashboard's 8787
+    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None,
+                      scheduler_kwargs={"dashboard_address": "127.0.0.1:0"}) as cluster, Client(cluster) as client:
+        yield client
+
+
+def _run_dask(function: Callable[..., Any], next_task: Callable[[], Optional[tuple]], scheduler: str, in_flight: int | None) -> Iterator[tuple[tuple, Any]]:
+    """:func:`run_dynamic` on a Dask cluster.
+
+    Each result is fetched as soon as its task finishes. A worker that dies mid-run has its tasks
+    run again by the scheduler on the others (up to ``distributed.scheduler.allowed-failures``
+    deaths per task, then ``KilledWorker`` is raised here); a finished result lost with its worker
+    before it was fetched is recomputed and ``future.result()`` waits for it. Every task is
+    yielded once: a future is dropped from ``pending`` when yielded and one reported again is
+    skipped.
     """
-    if scheduler is not None:
-        yield from _run_dask_dynamic(function, next_task, scheduler)
+    check_scheduler(scheduler)
+    first = next_task()
+    if first is None:  # nothing to do (a resumed run that had finished): no cluster to start
         return
-    if not isinstance(jobs, int) or jobs < 1:
-        raise InputError("jobs", f"must be a positive integer, got {jobs!r}")
-    if jobs == 1:
-        while (args := next_task()) is not None:
-            yield args, function(*args)
-        return
-    context = multiprocessing.get_context("fork")
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=context, initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
-        pending: dict = {}
+    from dask.distributed import as_completed
+
+    def following() -> Optional[tuple]:
+        nonlocal first
+        if first is not None:
+            args, first = first, None
+            return args
+        return next_task()
+
+    with dask_client(scheduler) as client:
+        pending: dict[str, tuple[Any, tuple]] = {}  # key -> (future, args)
+        queue = as_completed(loop=client.loop)
+        width, checked = 1, -float("inf")
         try:
             while True:
-                while len(pending) < jobs and (args := next_task()) is not None:
-                    pending[pool.submit(function, *args)] = args
+                if in_flight is not None:
+                    width = in_flight
+                elif time.monotonic() - checked > _WIDTH_REFRESH_S:
+                    width, checked = max(1, sum(client.nthreads().values())), time.monotonic()
+                while len(pending) < width and (args := following()) is not None:
+                    future = client.submit(function, *args, pure=False)
+                    pending[future.key] = (future, args)
+                    queue.add(future)
                 if not pending:
                     return
-                done, _ = wait(pending, return_when=FIRST_COMPLETED)
-                for future in done:
-                    args = pending.pop(future)
-                    yield args, future.result()
-        except BaseException:
-            for future in pending:
-                future.cancel()
-            raise
-
-
-def _run_dask_dynamic(function: Callable[..., Any], next_task: Callable[[], Optional[tuple]], scheduler: str) -> Iterator[tuple[tuple, Any]]:
-    try:
-        from dask.distributed import Client, as_completed
-    except ImportError:  # pragma: no cover - optional extra
-        raise InputError("scheduler", "Dask is not installed", "pip install 'gebc[distributed]'") from None
-    with Client(scheduler) as client:
-        width = max(1, sum(client.nthreads().values()))
-        pending: dict = {}
-        queue = as_completed()
-
-        def fill() -> None:
-            while len(pending) < width and (args := next_task()) is not None:
-                future = client.submit(function, *args, pure=False)
-                pending[future] = args
-                queue.add(future)
-
-        fill()
-        while pending:
-            future = next(queue)
-            args = pending.pop(future)
-            yield args, future.result()
-            fill()
-
-
-def _run_dask(function: Callable[..., Any], tasks: list[tuple], scheduler: str) -> Iterator[tuple[tuple, Any]]:
-    try:
-        from dask.distributed import Client, as_completed
-    except ImportError:  # pragma: no cover - optional extra
-        raise InputError("scheduler", "Dask is not installed", "pip install 'gebc[distributed]'") from None
-    with Client(scheduler) as client:
-        futures = {client.submit(function, *args, pure=False): args for args in tasks}
-        for future in as_completed(futures):
-            yield futures[future], future.result()
+                future = next(queue)
+                if future.key not in pending:
+                    continue
+                result = future.result()
+                _, args = pending.pop(future.key)
+                del future  # the last reference: the cluster may forget the result
+                yield args, result
+        finally:
+            if pending:
+                with contextlib.suppress(Exception):
+                    client.cancel([future for future, _ in pending.values()], force=True)

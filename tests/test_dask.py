@@ -1,0 +1,280 @@
+"""Distributed execution on Dask: envelopes on a real scheduler with two worker processes and on a
+``local:N`` cluster equal the local ones slice for slice, a run resumes across backends, a worker
+killed mid-run costs nothing (every task yielded exactly once), bad cluster specs are refused
+before any work, and an envelope job travels as bytes its workers unpickle once."""
+
+from __future__ import annotations
+
+import os
+import pickle
+import re
+import shutil
+import signal
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("dask.distributed")
+
+from dask.distributed import Client  # noqa: E402
+from typer.testing import CliRunner  # noqa: E402
+
+from gebc import envelope as envelope_module  # noqa: E402
+from gebc.cli import app  # noqa: E402
+from gebc.conditions import Conditions  # noqa: E402
+from gebc.config import load_scenario  # noqa: E402
+from gebc.envelope import EnvelopeJob, PackedJob, compute_envelope  # noqa: E402
+from gebc.errors import InputError  # noqa: E402
+from gebc.parallel import local_cluster_size, run_dynamic, run_tasks  # noqa: E402
+from gebc.results import EnvelopeResult  # noqa: E402
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+REORDERED = EXAMPLES / "paper-gains-reordered.toml"
+SCENARIO = load_scenario(REORDERED)
+K1 = SCENARIO.controllers[0]
+# full brackets: every slice is decided alike whatever the schedule (early clip: see test_early_clip_on_scheduler)
+SETTINGS = replace(SCENARIO.settings, slices=6, delta=0.1, clip_early=False)
+runner = CliRunner()
+
+
+@pytest.fixture(autouse=True)
+def _deadline():
+    """A hung cluster fails its test instead of the whole run."""
+    if not hasattr(signal, "SIGALRM"):  # pragma: no cover
+        yield
+        return
+
+    def expired(signum, frame):
+        raise TimeoutError("test_dask: the test ran past its 120 s deadline")
+
+    previous = signal.signal(signal.SIGALRM, expired)
+    signal.alarm(120)
+    try:
+        yield
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+
+
+def envelope(settings=SETTINGS, **kw):
+    return compute_envelope(SCENARIO.system, SCENARIO.barrier, [K1], settings, progress=False, **kw)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The envelope computed locally in this process (jobs=1), and its output directory."""
+    out = tmp_path_factory.mktemp("local") / "out"
+    return envelope(out_dir=out, jobs=1), out
+
+
+def rows(result: EnvelopeResult, name: str = "K1") -> list[dict]:
+    """Every field of every slice but its run time."""
+    return [{k: v for k, v in s.as_dict().items() if k != "seconds"} for s in result[name].slices]
+
+
+def loaded_jobs(address: str) -> dict[str, list[str]]:
+    with Client(address) as client:
+        return client.run(lambda: list(envelope_module._LOADED))
+
+
+# --- envelopes ---------------------------------------------------------------------------------
+def test_envelope_on_scheduler_equals_local(dask_cluster, reference):
+    local, _ = reference
+    assert {s.limit for s in local["K1"].slices} >= {"y2", "cap"}
+    result = envelope(scheduler=dask_cluster.address)
+    assert rows(result) == rows(local)
+    # the job went as a PackedJob, unpickled once by each worker that decided a slice
+    key = EnvelopeJob(Conditions(SCENARIO.system, K1, SCENARIO.barrier), SETTINGS).packed().key
+    assert any(key in keys for keys in loaded_jobs(dask_cluster.address).values())
+
+
+def test_local_cluster_equals_local(reference):
+    local, _ = reference
+    assert rows(envelope(scheduler="local:2")) == rows(local)
+
+
+def test_resume_across_backends(dask_cluster, reference, tmp_path):
+    local, local_out = reference
+    out = tmp_path / "out"
+    shutil.copytree(local_out, out)
+    (out / "envelope.json").unlink()
+    files = sorted((out / "slices").glob("*.json"))
+    assert len(files) == SETTINGS.slices
+    for f in files[1:4]:  # slices 2-4 left to the cluster
+        f.unlink()
+    resumed = envelope(out_dir=out, scheduler=dask_cluster.address)
+    assert rows(resumed) == rows(local)
+    seconds = {s.index: s.seconds for s in local["K1"].slices}
+    assert [s.index for s in resumed["K1"].slices if s.seconds == seconds[s.index]] == [1, 5, 6]  # read back, not decided again
+    assert len(list((out / "slices").glob("*.json"))) == SETTINGS.slices
+    # and back: slices the cluster wrote, finished locally
+    for f in sorted((out / "slices").glob("*.json"))[3:]:
+        f.unlink()
+    assert rows(envelope(out_dir=out, jobs=1)) == rows(local)
+
+
+def test_cli_on_scheduler(dask_cluster, reference, tmp_path):
+    local, _ = reference
+    text = REORDERED.read_text()
+    one = re.sub(r'\[\[controllers\]\]\nname = "K2"\n(.+\n)+?\n', "", text)  # K1 only
+    assert one.count("[[controllers]]") == 1
+    scenario = tmp_path / "k1.toml"
+    scenario.write_text(one)
+    out = tmp_path / "out"
+    r = runner.invoke(app, ["envelope", str(scenario), "--scheduler", dask_cluster.address, "--slices", "6", "--delta", "0.1", "--full-brackets",
+                            "--out", str(out), "--no-plot", "--no-progress"])
+    assert r.exit_code == 0, r.output
+    assert rows(EnvelopeResult.load(out / "envelope.json")) == rows(local)
+
+
+def test_early_clip_on_scheduler(dask_cluster):
+    """Early clip (the default) on two workers: slices started before their predecessors finished
+    have an older target, so values may differ from a serial run's, within delta; every v_lo is
+    still proven, below every counterexample of either run."""
+    settings = replace(SETTINGS, clip_early=True)
+    serial, remote = envelope(settings, jobs=1), envelope(settings, scheduler=dask_cluster.address)
+    for a, b in zip(serial["K1"].slices, remote["K1"].slices):
+        assert abs(a.value - b.value) <= settings.delta + 1e-12, (a, b)
+        for proven in (a, b):
+            assert all(proven.v_lo <= other.v_hi for other in (a, b) if other.v_hi is not None), (a, b)
+
+
+# --- the job on the wire -----------------------------------------------------------------------
+def test_packed_job_is_bytes_unpickled_once():
+    job = EnvelopeJob(Conditions(SCENARIO.system, K1, SCENARIO.barrier), SETTINGS)
+    packed = job.packed()
+    assert job.packed() is packed  # serialized once per job
+    wire = pickle.dumps(packed)
+    assert len(wire) < 100_000
+    envelope_module._LOADED.pop(packed.key, None)
+    first = pickle.loads(wire).load()
+    assert pickle.loads(wire).load() is first  # the worker's cache: unpickled once
+    assert first.settings == SETTINGS and type(first.compiled) is type(job.compiled)
+    # decides a slice exactly as the original
+    a = envelope_module._slice_task("K1", 2, None, job)
+    b = envelope_module._slice_task("K1", 2, None, PackedJob(packed.key, packed.payload))
+    assert {**a.as_dict(), "seconds": 0} == {**b.as_dict(), "seconds": 0}
+
+
+# --- the task loop -----------------------------------------------------------------------------
+def _sleepy(i: int, seconds: float) -> tuple[int, int]:
+    time.sleep(seconds)
+    return i, os.getpid()
+
+
+def _fails(i: int) -> int:
+    if i == 2:
+        raise ArithmeticError(f"task {i} failed")
+    return i
+
+
+@pytest.mark.parametrize("dynamic", [False, True], ids=["run_tasks", "run_dynamic"])
+def test_worker_killed_mid_run(dask_cluster, dynamic):
+    n, seconds = 8, 0.4
+    tasks = [(i, seconds) for i in range(n)]
+    handed: list[tuple] = []
+    if dynamic:
+        todo = iter(tasks)
+
+        def next_task():
+            t = next(todo, None)
+            if t is not None:
+                handed.append(t)
+            return t
+
+        run = run_dynamic(_sleepy, next_task, scheduler=dask_cluster.address)
+    else:
+        run = run_tasks(_sleepy, tasks, scheduler=dask_cluster.address)
+    seen, victim = [], None
+    addresses = [dask_cluster.worker_address(i) for i in range(2)]
+    try:
+        with Client(dask_cluster.address) as watcher:
+            for args, (i, pid) in run:
+                assert args == (i, seconds)
+                seen.append((i, pid))
+                if dynamic:  # never more tasks out than the cluster's 2 threads
+                    assert len(handed) - len(seen) <= 1
+                if victim is None:
+                    busy = [k for k, a in enumerate(addresses) if watcher.processing().get(a)]
+                    assert busy, "no worker was running a task when one was to be killed"
+                    victim = busy[0]
+                    victim_pid = watcher.run(os.getpid, workers=[addresses[victim]])[addresses[victim]]
+                    dask_cluster.kill_worker(victim)
+    finally:
+        if victim is not None:
+            dask_cluster.restart_worker(victim)
+    assert sorted(i for i, _ in seen) == list(range(n)), seen  # each task exactly once
+    assert victim is not None and any(pid != victim_pid for _, pid in seen[1:])
+    if dynamic:
+        assert handed == tasks
+
+
+def test_task_error_reaches_the_caller(dask_cluster):
+    with pytest.raises(ArithmeticError, match="task 2 failed"):
+        list(run_tasks(_fails, [(i,) for i in range(4)], scheduler=dask_cluster.address))
+
+
+def test_nothing_to_do_starts_no_cluster():
+    """No task (a finished run resumed): nothing connects (this address would time out)."""
+    start = time.perf_counter()
+    assert list(run_dynamic(_sleepy, lambda: None, scheduler="tcp://127.0.0.1:1")) == []
+    assert list(run_tasks(_sleepy, [], scheduler="local:2")) == []
+    assert time.perf_counter() - start < 1.0
+
+
+# --- bad specs ---------------------------------------------------------------------------------
+def test_cluster_specs():
+    assert local_cluster_size("local") == (os.cpu_count() or 1)
+    assert local_cluster_size("local:3") == 3
+    for address in ("tcp://127.0.0.1:8786", "localhost:8786", "127.0.0.1:8786"):
+        assert local_cluster_size(address) is None
+    for bad in ("local:0", "local:x", "local:", "local:-2", "local:1.5"):
+        with pytest.raises(InputError, match="--cluster.*local:N") as info:
+            local_cluster_size(bad)
+        assert repr(bad) in str(info.value)
+    with pytest.raises(InputError, match="--scheduler"):
+        local_cluster_size("  ")
+
+
+def test_bad_specs_refused_before_any_work(tmp_path):
+    with pytest.raises(InputError, match="--cluster"):
+        list(run_tasks(_sleepy, [(0, 0.0)], scheduler="local:0"))
+    with pytest.raises(InputError, match="--cluster"):
+        list(run_dynamic(_sleepy, lambda: None, scheduler="local:x"))
+    with pytest.raises(InputError, match="--cluster"):
+        envelope(out_dir=tmp_path / "never", scheduler="local:x")
+    assert not (tmp_path / "never").exists()
+
+
+def one_line_error(result, *words):
+    text = result.output.strip()
+    assert result.exit_code == 2, (result.output, result.exception)
+    assert "Traceback" not in text and len(text.splitlines()) == 1, text
+    for w in words:
+        assert w in text, (w, text)
+
+
+@pytest.mark.parametrize("options, words", [
+    (["--cluster", "local:0"], ["--cluster", "local:0", "local:N"]),
+    (["--cluster", "local:x"], ["--cluster", "local:x"]),
+    (["--cluster", "local:2", "--scheduler", "tcp://127.0.0.1:8786"], ["--cluster", "--scheduler", "mutually exclusive"]),
+    (["--scheduler", "local:2"], ["--scheduler", "--cluster local:2"]),
+    (["--cluster", "tcp://127.0.0.1:8786"], ["--cluster", "--scheduler ADDRESS"]),
+])
+def test_cli_bad_cluster_options(tmp_path, options, words):
+    out = tmp_path / "never"
+    one_line_error(runner.invoke(app, ["envelope", str(REORDERED), *options, "--out", str(out), "--no-progress"]), *words)
+    assert not out.exists()
+
+
+def test_cli_cluster_without_dask(monkeypatch, tmp_path):
+    for m in ("dask", "distributed"):
+        monkeypatch.setitem(sys.modules, m, None)
+    out = tmp_path / "never"
+    one_line_error(runner.invoke(app, ["envelope", str(REORDERED), "--cluster", "local:2", "--out", str(out), "--no-progress"]),
+                   "--cluster", "pip install 'gebc[distributed]'")
+    assert not out.exists()
+
