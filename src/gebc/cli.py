@@ -47,6 +47,14 @@ def _check_envelope_options(jobs: int, scheduler: str | None, settings, cluster:
     """Every option of ``gebc envelope`` that the settings do not validate themselves, checked
     before any work (no output directory, no resume, no progress bar on bad input). Returns the
     cluster to run on (``compute_envelope``'s ``scheduler``): the address, ``local[:N]``, or None."""
+    spec = _where_to_run(jobs, scheduler, cluster)
+    _require_backend(settings.backend)
+    return spec
+
+
+def _where_to_run(jobs: int, scheduler: str | None, cluster: str | None) -> str | None:
+    """--jobs / --scheduler / --cluster, validated before any work, as the ``scheduler``
+    argument of :mod:`gebc.parallel` (an address, ``local[:N]``, or None for local processes)."""
     from .parallel import check_scheduler, local_cluster_size
 
     if scheduler is not None and cluster is not None:
@@ -61,7 +69,6 @@ def _check_envelope_options(jobs: int, scheduler: str | None, settings, cluster:
         raise InputError("--jobs", f"must be a positive integer, got {jobs!r}", "give --jobs 1 or more (default: every core)")
     if spec is not None:
         check_scheduler(spec)
-    _require_backend(settings.backend)
     return spec
 
 
@@ -399,6 +406,58 @@ def invariant_command(
 
 def main() -> None:  # pragma: no cover
     app()
+
+
+
+
+@app.command()
+def sweep(
+    scenario: Path = typer.Argument(..., help="scenario TOML file"),
+    vary: list[str] = typer.Option(..., "--vary", help="KEY=V1,V2,... or KEY=LO:HI:N[:log] (a grid), KEY=LO:HI[:log] (a range, with --samples); "
+                                   "keys: barrier.D, barrier.lambda1, system.J[0], system.uncertainty.bounds, controllers.NAME.kp, "
+                                   "controllers.NAME.kd[2], controllers.NAME.kd.scale, ... (repeat --vary for several keys)"),
+    samples: Optional[int] = typer.Option(None, help="a design of this many points over the ranges instead of the grid"),
+    design: str = typer.Option("sobol", help="with --samples: sobol (scrambled) or random"),
+    seed: int = typer.Option(0, help="seed of the --samples design"),
+    controller: Optional[list[str]] = typer.Option(None, "--controller", "-c", help="controllers decided at each point (default: those the keys vary, else all)"),
+    slices: int = typer.Option(20, help="theta slices of each point's envelope"),
+    delta: float = typer.Option(1e-2, help="precision on |Omega| of each point's envelope (rad/s)"),
+    step: bool = typer.Option(True, help="also the nominal step response of each point (rise/settling time, overshoot, peak rate and torque)"),
+    step_theta: float = typer.Option(20.0, help="initial attitude error of the step response (deg)"),
+    metric: str = typer.Option("area", help="what the plot shows: area, cap_ratio, min_value, settling_time, ..."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="result directory (default: out/<scenario>-sweep); rerun with the same --out to resume"),
+    jobs: int = typer.Option(os.cpu_count() or 1, "--jobs", "-j", help="local worker processes (one point each)"),
+    scheduler: Optional[str] = typer.Option(None, help="Dask scheduler address (tcp://host:8786) to run the points on a cluster"),
+    cluster: Optional[str] = typer.Option(None, help="start a local Dask cluster for the run: local or local:N (N workers)"),
+    plot: bool = typer.Option(True, help="write the sweep and Pareto plots"),
+    progress: bool = typer.Option(True, help="show a progress bar"),
+) -> None:
+    """Envelope metrics (and step responses) over a grid or design of scenario parameters."""
+    from .sweep import METRIC_COLUMNS, STEP_COLUMNS, Parameter, SweepSettings, run_sweep
+
+    out_dir = out or Path("out") / f"{scenario.stem}-sweep"
+    try:
+        parameters = [Parameter.parse(v) for v in vary]
+        settings = SweepSettings(slices=slices, delta=delta, step=step, step_theta_deg=step_theta)
+        if metric not in METRIC_COLUMNS + STEP_COLUMNS:
+            raise InputError("--metric", f"unknown metric {metric!r}", f"choose one of {list(METRIC_COLUMNS + STEP_COLUMNS)}")
+        where = _where_to_run(jobs, scheduler, cluster)
+        with _workers_stop_on_interrupt():
+            result = run_sweep(scenario, parameters, samples=samples, design=design, seed=seed, settings=settings, controllers=controller,
+                               out_dir=out_dir, jobs=jobs, scheduler=where, progress=progress)
+    except (GebcError, ValueError, OSError) as err:
+        _fail(err)
+        return
+    except KeyboardInterrupt:
+        kept = len(list((out_dir / "points").glob("*.json"))) if (out_dir / "points").is_dir() else 0
+        typer.secho(f"\ninterrupted: {kept} finished points kept in {out_dir / 'points'}; run the same command again to resume",
+                    fg=typer.colors.YELLOW, err=True)
+        raise typer.Exit(130) from None
+    typer.echo(result.summary())
+    written = [out_dir / "sweep.csv", out_dir / "sweep.parquet"]
+    if plot and result.ok():
+        written += result.plot(out_dir, metric)
+    typer.echo(f"\nwrote {', '.join(str(p) for p in written)}")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -149,3 +149,105 @@ def plot_time_series(mc: Any, stem: str | os.PathLike) -> list[Path]:
     axes[0].set_title(f"Closed loop with the safety filter ({chosen[0].disturbance} disturbance)")
     fig.tight_layout()
     return _savefig(fig, Path(stem))
+
+
+def plot_sweep(result: Any, references: dict, stem: str | os.PathLike, metric: str = "area") -> list[Path]:
+    """The sweep's picture: ``metric`` (and the settling time) against one varied key, or a
+    heatmap of ``metric`` over two keys (other keys: the first two are drawn, the rows of equal
+    first-two coordinates averaged); the unmodified scenario's controllers marked (hollow:
+    position approximate, see :func:`gebc.sweep.reference_coordinates`)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys, rows = result.keys, result.ok()
+    names = sorted({r["controller"] for r in result.rows})
+    fig, axes = plt.subplots(1, len(names), figsize=(6.2 * len(names), 4.6), squeeze=False)
+    for ax, name in zip(axes[0], names):
+        mine = [r for r in rows if r["controller"] == name]
+        if len(keys) == 1:
+            mine.sort(key=lambda r: r[keys[0]])
+            x = [r[keys[0]] for r in mine]
+            ax.plot(x, [r[metric] for r in mine], "o-", color=COLORS[0], label=metric)
+            ax.set_xlabel(keys[0])
+            ax.set_ylabel(_METRIC_LABELS.get(metric, metric), color=COLORS[0])
+            if any(r.get("settling_time") is not None for r in mine):
+                twin = ax.twinx()
+                twin.plot(x, [r.get("settling_time") for r in mine], "s--", color=COLORS[2], label="settling time")
+                twin.set_ylabel("settling time (s)", color=COLORS[2])
+            for k, (ref, (coords, exact)) in enumerate(references.items()):
+                ax.axvline(coords[0], color=COLORS[(k + 3) % len(COLORS)], linestyle=":" if exact else "-.", label=f"{ref}{'' if exact else ' (approx.)'}")
+        else:
+            xs, ys = sorted({r[keys[0]] for r in mine}), sorted({r[keys[1]] for r in mine})
+            grid = np.full((len(ys), len(xs)), np.nan)
+            for i, y in enumerate(ys):
+                for j, x in enumerate(xs):
+                    vals = [r[metric] for r in mine if r[keys[0]] == x and r[keys[1]] == y and r[metric] is not None]
+                    if vals:
+                        grid[i, j] = float(np.mean(vals))
+            if len(xs) * len(ys) == len(mine) or len(keys) > 2:
+                mesh = ax.pcolormesh(_edges(xs), _edges(ys), grid, shading="flat", cmap="viridis")
+            else:  # a random design: points, not cells
+                mesh = ax.scatter([r[keys[0]] for r in mine], [r[keys[1]] for r in mine], c=[r[metric] for r in mine], cmap="viridis", s=40)
+            fig.colorbar(mesh, ax=ax, label=_METRIC_LABELS.get(metric, metric))
+            failed = [r for r in result.rows if r["controller"] == name and r["status"] != "ok"]
+            if failed:
+                ax.plot([r[keys[0]] for r in failed], [r[keys[1]] for r in failed], "rx", label="failed point")
+            for k, (ref, (coords, exact)) in enumerate(references.items()):
+                ax.plot(coords[0], coords[1], marker="*", markersize=15, linestyle="none", markeredgecolor="white" if exact else COLORS[(k + 3) % len(COLORS)],
+                        markerfacecolor=COLORS[(k + 3) % len(COLORS)] if exact else "none", label=f"{ref}{'' if exact else ' (approx.)'}")
+            ax.set_xlabel(keys[0])
+            ax.set_ylabel(keys[1])
+            if all(v > 0 for v in xs) and max(xs) / min(xs) > 5:
+                ax.set_xscale("log")
+            if all(v > 0 for v in ys) and max(ys) / min(ys) > 5:
+                ax.set_yscale("log")
+        ax.set_title(f"{name}: {_METRIC_LABELS.get(metric, metric)}")
+        ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    return _savefig(fig, Path(stem))
+
+
+def plot_pareto(result: Any, stem: str | os.PathLike, maximize: str = "area", minimize: str = "settling_time") -> list[Path]:
+    """Every point's ``maximize`` against ``minimize``, the Pareto front joined, the unmodified
+    scenario's controllers (``result.reference``) marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .sweep import pareto_front
+
+    fig, ax = plt.subplots(figsize=(6.5, 4.6))
+    rows = result.ok()
+    ax.scatter([r[minimize] for r in rows], [r[maximize] for r in rows], s=18, color="0.55", label="sweep points")
+    front = pareto_front(rows, maximize, minimize)
+    ax.plot([r[minimize] for r in front], [r[maximize] for r in front], "o-", color=COLORS[0], label="Pareto front")
+    for k, r in enumerate(result.reference):
+        if r["status"] == "ok":
+            ax.plot(r[minimize], r[maximize], marker="*", markersize=15, linestyle="none", color=COLORS[(k + 3) % len(COLORS)], label=f"{r['controller']} (as given)")
+    ax.set_xlabel(_METRIC_LABELS.get(minimize, minimize))
+    ax.set_ylabel(_METRIC_LABELS.get(maximize, maximize))
+    ax.set_title("certified envelope vs closed-loop performance")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    return _savefig(fig, Path(stem))
+
+
+_METRIC_LABELS = {"area": "certified area (rad^2/s)", "settling_time": "settling time (s)", "cap_ratio": "share of the cap's area",
+                  "min_value": "min V (rad/s)", "rise_time": "rise time (s)", "overshoot": "overshoot", "peak_rate": "peak rate (rad/s)",
+                  "peak_torque": "peak torque (N m)"}
+
+
+def _edges(values: list[float]) -> np.ndarray:
+    """Cell edges around sorted centres (midpoints; log-midpoints for positive ranges > 5x)."""
+    v = np.asarray(values, dtype=float)
+    if len(v) == 1:
+        return np.array([v[0] * 0.9, v[0] * 1.1]) if v[0] else np.array([-0.5, 0.5])
+    logs = np.all(v > 0) and v[-1] / v[0] > 5
+    w = np.log(v) if logs else v
+    mid = (w[1:] + w[:-1]) / 2
+    edges = np.concatenate([[w[0] - (mid[0] - w[0])], mid, [w[-1] + (w[-1] - mid[-1])]])
+    return np.exp(edges) if logs else edges
