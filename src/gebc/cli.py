@@ -460,5 +460,49 @@ def sweep(
     typer.echo(f"\nwrote {', '.join(str(p) for p in written)}")
 
 
+@app.command()
+def tune(
+    scenario: Path = typer.Argument(..., help="scenario TOML file"),
+    controller: str = typer.Option(..., "--controller", "-c", help="the controller whose gains are tuned"),
+    maximize: str = typer.Option("area", help="the metric to maximize: area (certified, rad^2/s), cap_ratio, min_value, ..."),
+    subject_to: Optional[list[str]] = typer.Option(None, "--subject-to", help="a constraint on a point's metrics, e.g. 'settling_time<=0.5' (repeatable)"),
+    vary: Optional[list[str]] = typer.Option(None, "--vary", help="KEY=LO:HI[:log] ranges to search (default: the controller's two gains as scales 0.25:4:log)"),
+    budget: int = typer.Option(60, help="about this many coarse envelopes in the search"),
+    seed: int = typer.Option(0, help="seed of the optimiser (the same seed proposes the same points: a rerun resumes from the cache)"),
+    slices: int = typer.Option(20, help="theta slices of the coarse envelopes inside the loop"),
+    delta: float = typer.Option(1e-2, help="precision on |Omega| of the coarse envelopes (rad/s)"),
+    certify: bool = typer.Option(True, help="certify the winner at the scenario's own settings and write tuned.toml"),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="result directory (default: out/<scenario>-tune-<controller>)"),
+    jobs: int = typer.Option(os.cpu_count() or 1, "--jobs", "-j", help="local worker processes"),
+    scheduler: Optional[str] = typer.Option(None, help="Dask scheduler address (tcp://host:8786)"),
+    cluster: Optional[str] = typer.Option(None, help="start a local Dask cluster for the run: local or local:N"),
+    progress: bool = typer.Option(True, help="show progress bars"),
+) -> None:
+    """Tune a controller's gains for the largest certified envelope (or another metric)."""
+    from .sweep import Parameter, SweepSettings
+    from .tune import Constraint, tune as run_tune
+
+    out_dir = out or Path("out") / f"{scenario.stem}-tune-{controller}"
+    try:
+        parameters = [Parameter.parse(v) for v in vary] if vary else None
+        constraints = [Constraint.parse(c) for c in subject_to or []]
+        settings = SweepSettings(slices=slices, delta=delta)
+        where = _where_to_run(jobs, scheduler, cluster)
+        with _workers_stop_on_interrupt():
+            result = run_tune(scenario, controller, parameters=parameters, maximize=maximize, subject_to=constraints, budget=budget, seed=seed,
+                              settings=settings, certify=certify, out_dir=out_dir, jobs=jobs, scheduler=where, progress=progress)
+    except (GebcError, ValueError, OSError) as err:
+        _fail(err)
+        return
+    except KeyboardInterrupt:
+        typer.secho(f"\ninterrupted: finished points kept in {out_dir / 'points'}; run the same command again to resume", fg=typer.colors.YELLOW, err=True)
+        raise typer.Exit(130) from None
+    typer.echo(result.summary())
+    typer.echo(f"\nwrote {out_dir / 'tune.csv'}, {out_dir / 'tune.parquet'}, {out_dir / 'tune.json'}"
+               + (f", {result.scenario_file}" if result.scenario_file else ""))
+    if result.best is None:
+        raise typer.Exit(1)
+
+
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())

@@ -1,0 +1,269 @@
+"""Gain tuning on envelope metrics: maximize a metric (default the certified area) over a
+controller's gains, subject to closed-loop constraints, with coarse envelopes inside the loop
+and the winner certified at the scenario's full settings.
+
+The optimiser is SciPy's differential evolution, on the unit cube mapped onto each gain's range
+(log scale by default). Why DE and not Optuna or Nelder-Mead: the objective is a staircase
+(areas move in steps of the sweep's delta), so local and model-based methods stall on its flat
+parts while a population does not; DE evaluates a whole generation at once, which is exactly
+what :func:`gebc.sweep.decide_points` runs in parallel (local processes or Dask); with a seed it
+proposes the same points again, so a killed run resumes from the point cache it shares with
+``gebc sweep``; and SciPy is already a dependency. Constraints are a penalty that ranks every
+feasible point above every infeasible one.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import operator
+import re
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from .errors import InputError
+from .results import atomic_write
+from .sweep import (METRIC_COLUMNS, STEP_COLUMNS, Parameter, SweepSettings, _rows, check_parameters, decide_points, load_base,
+                    resolve_point)
+
+_OPS = {"<=": operator.le, ">=": operator.ge, "<": operator.lt, ">": operator.gt}
+#: default search range of each gain, as a scale of the scenario's own gains
+DEFAULT_SCALE = (0.25, 4.0)
+_GAINS = {"euler_pd": ("kp", "kd"), "geometric_pd": ("kR", "kW")}
+
+
+@dataclass(frozen=True)
+class Constraint:
+    """``column op bound`` on a sweep row, e.g. ``settling_time<=0.5``."""
+
+    column: str
+    op: str
+    bound: float
+
+    @classmethod
+    def parse(cls, text: str) -> "Constraint":
+        m = re.fullmatch(r"\s*([A-Za-z_][\w]*)\s*(<=|>=|<|>)\s*(\S+)\s*", text)
+        columns = METRIC_COLUMNS + STEP_COLUMNS
+        if m is None:
+            raise InputError("--subject-to", f"cannot read {text!r}", "write COLUMN<=NUMBER, e.g. settling_time<=0.5")
+        if m.group(1) not in columns:
+            raise InputError("--subject-to", f"unknown column {m.group(1)!r}", f"choose one of {list(columns)}")
+        try:
+            bound = float(m.group(3))
+        except ValueError:
+            raise InputError("--subject-to", f"the bound {m.group(3)!r} is not a number") from None
+        if not math.isfinite(bound):
+            raise InputError("--subject-to", f"the bound must be finite, got {bound}")
+        return cls(m.group(1), m.group(2), bound)
+
+    def violation(self, row: dict) -> float:
+        """0 when ``row`` satisfies the constraint, else how far off (inf when the value is missing)."""
+        value = row.get(self.column)
+        if value is None or not math.isfinite(value):
+            return math.inf
+        if _OPS[self.op](value, self.bound):
+            return 0.0
+        return max(abs(value - self.bound) / max(abs(self.bound), 1e-12), 1e-12)  # > 0 also on the bound of a strict one
+
+    def __str__(self) -> str:
+        return f"{self.column}{self.op}{self.bound:g}"
+
+
+def default_parameters(base: dict, controller: str) -> list[Parameter]:
+    """The controller's two gains, each as a common scale of its own vector over DEFAULT_SCALE
+    (log scale): the axes keep their ratios."""
+    table = next((t for t in base["controllers"] if t.get("name") == controller), None)
+    if table is None:
+        raise InputError("--controller", f"no controller named {controller!r}", f"choose among {[t.get('name') for t in base['controllers']]}")
+    low, high = DEFAULT_SCALE
+    return [Parameter(f"controllers.{controller}.{g}.scale", (), low, high, True) for g in _GAINS[table.get("type", "euler_pd")]]
+
+
+@dataclass
+class TuneResult:
+    """Every evaluated point (rows as in a sweep), the winner and its full-settings certificate."""
+
+    keys: list[str]
+    rows: list[dict]
+    best: dict | None
+    final: Any = None                        # EnvelopeResult at the scenario's settings: the tuned and the given controllers
+    comparison: dict = field(default_factory=dict)   # controller -> full-settings metric
+    scenario_file: Path | None = None
+    constraints: list = field(default_factory=list)
+    metric: str = "area"
+    computed: int = 0                        # points decided by this run (the others came from the cache)
+
+    def summary(self) -> str:
+        feasible = [r for r in self.rows if r["status"] == "ok" and r.get("feasible")]
+        lines = [f"{len(self.rows)} points evaluated ({self.computed} computed, the rest from the cache), {len(feasible)} feasible" + (f" ({', '.join(map(str, self.constraints))})" if self.constraints else "")]
+        if self.best is None:
+            lines.append("no feasible point: relax the constraints or widen the ranges")
+            return "\n".join(lines)
+        params = ", ".join(f"{k} = {self.best[k]:.4g}" for k in self.keys)
+        lines.append(f"best at the tuning settings: {self.metric} {self.best[self.metric]:.4f} ({params})")
+        if self.comparison:
+            tuned = self.best["controller_tuned"]
+            mine = self.comparison[tuned]
+            lines.append(f"certified at full settings: {tuned} {self.metric} = {mine:.4f}")
+            for name, value in self.comparison.items():
+                if name != tuned:
+                    change = f"{(mine / value - 1):+.1%}" if value else "n/a"
+                    lines.append(f"  vs {name}: {value:.4f} ({change})")
+        if self.scenario_file is not None:
+            lines.append(f"tuned scenario: {self.scenario_file}")
+        return "\n".join(lines)
+
+
+def tune(scenario: str | Path, controller: str, *, parameters: Sequence[Parameter] | None = None, maximize: str = "area",
+         subject_to: Sequence[Constraint] = (), budget: int = 60, seed: int = 0, settings: SweepSettings = SweepSettings(),
+         certify: bool = True, out_dir: str | Path | None = None, jobs: int = 1, scheduler: str | None = None, progress: bool = True) -> TuneResult:
+    """Maximize ``maximize`` of ``controller`` over ``parameters`` (default: its two gains as
+    scales in [1/4, 4]) with about ``budget`` coarse evaluations, then certify the winner at
+    the scenario's own settings next to the scenario's controllers and write ``tuned.toml``."""
+    from scipy.optimize import differential_evolution
+
+    if maximize not in METRIC_COLUMNS + STEP_COLUMNS:
+        raise InputError("--maximize", f"unknown metric {maximize!r}", f"choose one of {list(METRIC_COLUMNS + STEP_COLUMNS)}")
+    if isinstance(budget, bool) or not isinstance(budget, int) or budget < 4:
+        raise InputError("--budget", f"must be an integer of at least 4, got {budget!r}")
+    base, scenario_obj = load_base(scenario)
+    params = list(parameters) if parameters else default_parameters(base, controller)
+    if any(p.low == p.high for p in params):
+        raise InputError("--vary", "a tuned key needs a range LO:HI with LO < HI")
+    for p in params:  # the key exists and both ends of its range give a valid scenario
+        check_parameters(base, [p], [{p.key: p.low}, {p.key: p.high}])
+    scenario_obj.controller(controller)
+    keys = [p.key for p in params]
+    cache = Path(out_dir) / "points" if out_dir is not None else None
+    rows: list[dict] = []
+    generation, computed = [0], [0]
+
+    def evaluate(population: np.ndarray) -> list[float]:
+        points = [{p.key: float(p.scaled(np.array(u[j]))) for j, p in enumerate(params)} for u in np.atleast_2d(population)]
+        data = [resolve_point(base, pt)[0] for pt in points]
+        reasons = [_invalid(d) for d in data]
+        ids, answers, new, _ = decide_points(data, reasons, [controller], settings, cache=cache, jobs=jobs, scheduler=scheduler,
+                                           progress=progress, desc=f"generation {generation[0]}")
+        energies = []
+        for pt, h in zip(points, ids):
+            row = _rows(h, pt, [controller], answers[h])[0]
+            row["generation"] = generation[0]
+            energies.append(_energy(row, maximize, subject_to))
+            row["feasible"] = row["status"] == "ok" and all(c.violation(row) == 0 for c in subject_to)
+            rows.append(row)
+        generation[0] += 1
+        computed[0] += new
+        return energies
+
+    dims = len(params)
+    pop = max(5, min(15, budget // 4))
+    popsize = max(1, math.ceil(pop / dims))
+    maxiter = max(0, budget // (popsize * dims) - 1)
+    differential_evolution(lambda u: evaluate(np.atleast_2d(u))[0], [(0.0, 1.0)] * dims, popsize=popsize, maxiter=maxiter, seed=seed,
+                           init="sobol" if _power_of_two(popsize * dims) else "latinhypercube", polish=False, updating="deferred",
+                           workers=lambda _f, population: evaluate(np.array(list(population))))
+    feasible = [r for r in rows if r["feasible"]]
+    best = max(feasible, key=lambda r: (r[maximize], -r["generation"])) if feasible else None
+    result = TuneResult(keys, rows, best, constraints=list(subject_to), metric=maximize, computed=computed[0])
+    if out_dir is not None:
+        _write_rows(rows, keys, Path(out_dir))
+    if best is not None and certify:
+        _certify(result, base, scenario_obj, controller, best, out_dir, jobs, scheduler, progress)
+    if out_dir is not None:
+        atomic_write(Path(out_dir) / "tune.json", json.dumps({"scenario": str(scenario), "controller": controller, "maximize": maximize,
+                                                                "subject_to": [str(c) for c in subject_to], "budget": budget, "seed": seed,
+                                                                "parameters": [asdict(p) for p in params], "settings": asdict(settings),
+                                                                "best": best, "full_settings": result.comparison}, indent=1, default=str))
+    return result
+
+
+def _power_of_two(n: int) -> bool:
+    return n > 0 and n & (n - 1) == 0
+
+
+def _invalid(data: dict) -> str | None:
+    from .config import scenario_from_dict
+
+    try:
+        scenario_from_dict(copy.deepcopy(data))
+        return None
+    except InputError as err:
+        return str(err)
+
+
+def _energy(row: dict, maximize: str, constraints: Sequence[Constraint]) -> float:
+    """DE minimizes: -metric for a feasible point (<= 0 for the non-negative metrics); an
+    infeasible point 1 + its total violation; a failed point 1e6."""
+    if row["status"] != "ok" or row.get(maximize) is None or not math.isfinite(row[maximize]):
+        return 1e6
+    violation = sum(c.violation(row) for c in constraints)
+    if violation > 0:
+        return 1.0 + min(violation, 1e5)
+    value = row[maximize]
+    return -value if maximize not in ("rise_time", "settling_time", "overshoot", "peak_rate", "peak_torque") else value - 1e5
+
+
+def _write_rows(rows: list[dict], keys: list[str], directory: Path) -> None:
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+    import pyarrow.parquet as pq
+
+    from .sweep import _schema
+
+    schema = _schema(keys).append(pa.field("generation", pa.int64())).append(pa.field("feasible", pa.bool_()))
+    table = pa.Table.from_pylist(rows, schema=schema)
+    directory.mkdir(parents=True, exist_ok=True)
+    pacsv.write_csv(table, str(directory / "tune.csv"))
+    pq.write_table(table, str(directory / "tune.parquet"))
+
+
+def _certify(result: TuneResult, base: dict, scenario_obj: Any, controller: str, best: dict, out_dir: str | Path | None,
+             jobs: int, scheduler: str | None, progress: bool) -> None:
+    """The winner, renamed ``<controller>-tuned``, next to the scenario's controllers at the
+    scenario's own settings; ``tuned.toml`` holds all of them."""
+    import tomli_w
+
+    from .config import scenario_from_dict
+    from .envelope import compute_envelope
+    from .metrics import envelope_metrics
+
+    data, _ = resolve_point(base, {k: best[k] for k in result.keys})
+    tuned_name = f"{controller}-tuned"
+    tuned_table = copy.deepcopy(next(t for t in data["controllers"] if t.get("name") == controller))
+    tuned_table["name"] = tuned_name
+    full = copy.deepcopy(base)
+    full["controllers"] = [*copy.deepcopy(base["controllers"]), tuned_table]
+    full["name"] = f"{base.get('name', 'scenario')} + {tuned_name}"
+    full.pop("note", None)
+    sc = scenario_from_dict(copy.deepcopy(full))
+    settings = replace(sc.settings, algorithm="direct", backend="gebc")
+    final_dir = Path(out_dir) / "certified" if out_dir is not None else None
+    final = compute_envelope(sc.system, sc.barrier, sc.controllers, settings, out_dir=final_dir, jobs=jobs, scheduler=scheduler,
+                             progress=progress, scenario={"name": sc.name, **full})
+    best["controller_tuned"] = tuned_name
+    result.final = final
+    metric = result.metric if result.metric in ("area", "cap_area", "cap_ratio", "min_value") else "area"
+    result.comparison = {e.name: getattr(envelope_metrics(e, v_max=settings.v_max), metric) for e in final.envelopes}
+    if out_dir is not None:
+        path = Path(out_dir) / "tuned.toml"
+        header = (f"# {tuned_name}: tuned by gebc tune ({result.metric}"
+                  + (f", subject to {', '.join(map(str, result.constraints))}" if result.constraints else "") + ")\n"
+                  + "".join(f"# certified {metric} at the file's settings: {n} {v:.6g}\n" for n, v in result.comparison.items()))
+        atomic_write(path, header + tomli_w.dumps(_plain(full)))
+        result.scenario_file = path
+        final.plot(Path(out_dir) / "certified" / "envelope")
+
+
+def _plain(value: Any) -> Any:
+    """TOML-writable copy (tuples to lists, numpy numbers to floats)."""
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value

@@ -1,0 +1,93 @@
+"""Gain tuning: constraints, the optimiser's bookkeeping, resume from the point cache, and the
+winner certified at the scenario's own settings and written as a scenario file."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gebc.config import load_scenario
+from gebc.envelope import compute_envelope
+from gebc.errors import InputError
+from gebc.metrics import envelope_metrics
+from gebc.sweep import Parameter, SweepSettings
+from gebc.tune import Constraint, default_parameters, tune
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = SweepSettings(slices=4, delta=0.05, step_duration=3.0)
+
+
+@pytest.fixture(scope="module")
+def small_scenario(tmp_path_factory) -> Path:
+    """The gains-reordered example at full settings of 4 slices, delta 0.05 (fast)."""
+    text = (ROOT / "examples" / "paper-gains-reordered.toml").read_text()
+    text = text.replace("slices = 40", "slices = 4").replace("delta = 1e-3", "delta = 0.05")
+    path = tmp_path_factory.mktemp("tune") / "small.toml"
+    path.write_text(text)
+    return path
+
+
+def test_constraints():
+    c = Constraint.parse(" settling_time <= 0.5")
+    assert (c.column, c.op, c.bound) == ("settling_time", "<=", 0.5) and str(c) == "settling_time<=0.5"
+    assert c.violation({"settling_time": 0.4}) == 0 and c.violation({"settling_time": 0.75}) == pytest.approx(0.5)
+    assert c.violation({"settling_time": math.nan}) == math.inf and c.violation({}) == math.inf
+    assert Constraint.parse("area>1").violation({"area": 1.0}) > 0
+    for bad, needle in [("settling<=1", "unknown column"), ("area=1", "cannot read"), ("area<=x", "not a number"), ("area<=inf", "finite")]:
+        with pytest.raises(InputError, match=needle):
+            Constraint.parse(bad)
+
+
+def test_default_search_space_and_bad_input(small_scenario):
+    from gebc.sweep import load_base
+
+    base, _ = load_base(small_scenario)
+    keys = [(p.key, p.low, p.high, p.log) for p in default_parameters(base, "K2")]
+    assert keys == [("controllers.K2.kp.scale", 0.25, 4.0, True), ("controllers.K2.kd.scale", 0.25, 4.0, True)]
+    with pytest.raises(InputError, match="no controller named 'K9'"):
+        tune(small_scenario, "K9", settings=TINY, progress=False)
+    with pytest.raises(InputError, match="--maximize"):
+        tune(small_scenario, "K2", maximize="speed", settings=TINY, progress=False)
+    with pytest.raises(InputError, match="--budget"):
+        tune(small_scenario, "K2", budget=2, settings=TINY, progress=False)
+    with pytest.raises(InputError, match=r"--vary barrier.D.*value 3"):  # an end of the range that is no scenario
+        tune(small_scenario, "K2", parameters=[Parameter.parse("barrier.D=0.1:3")], settings=TINY, progress=False)
+
+
+def test_tune_finds_a_feasible_best_certifies_it_and_resumes(small_scenario, tmp_path):
+    limit = Constraint.parse("settling_time<=1.2")
+    result = tune(small_scenario, "K2", subject_to=[limit], budget=12, seed=1, settings=TINY, out_dir=tmp_path, jobs=2, progress=False)
+    assert len(result.rows) == 12 and result.computed == len({r["point"] for r in result.rows})
+    feasible = [r for r in result.rows if r["feasible"]]
+    assert feasible and all(r["settling_time"] <= 1.2 for r in feasible)
+    assert all(not r["feasible"] for r in result.rows if r["settling_time"] > 1.2)
+    best = result.best
+    assert best["area"] == max(r["area"] for r in feasible)
+    # the winner, certified at the file's settings, next to K1 and K2, and written as a scenario
+    tuned = load_scenario(tmp_path / "tuned.toml")
+    assert [c.name for c in tuned.controllers] == ["K1", "K2", "K2-tuned"]
+    given = load_scenario(small_scenario).controller("K2").parameters
+    gains = tuned.controller("K2-tuned").parameters
+    assert np.allclose(gains["kp"], np.array(given["kp"]) * best["controllers.K2.kp.scale"], rtol=1e-12)
+    assert np.allclose(gains["kd"], np.array(given["kd"]) * best["controllers.K2.kd.scale"], rtol=1e-12)
+    direct = compute_envelope(tuned.system, tuned.barrier, [tuned.controller("K2-tuned")], tuned.settings, progress=False)["K2-tuned"]
+    assert result.comparison["K2-tuned"] == pytest.approx(envelope_metrics(direct, v_max=tuned.settings.v_max).area, rel=1e-12)
+    assert set(result.comparison) == {"K1", "K2", "K2-tuned"} and "vs K2" in result.summary()
+    # the same seed proposes the same points: a rerun decides nothing again
+    again = tune(small_scenario, "K2", subject_to=[limit], budget=12, seed=1, settings=TINY, out_dir=tmp_path, jobs=1, progress=False)
+    assert again.computed == 0 and again.best["point"] == best["point"]
+    assert (tmp_path / "tune.parquet").exists() and (tmp_path / "certified" / "envelope.json").exists()
+
+
+def test_an_infeasible_constraint_gives_no_winner(small_scenario, tmp_path):
+    from typer.testing import CliRunner
+
+    from gebc.cli import app
+
+    res = CliRunner().invoke(app, ["tune", str(small_scenario), "-c", "K2", "--subject-to", "settling_time<=0.001", "--budget", "6",
+                                   "--slices", "3", "--delta", "0.1", "--jobs", "2", "--no-progress", "-o", str(tmp_path)])
+    assert res.exit_code == 1, res.output
+    assert "no feasible point" in res.output and not (tmp_path / "tuned.toml").exists()
