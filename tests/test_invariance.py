@@ -210,51 +210,41 @@ def test_a_too_steep_cap_is_refuted_on_its_surface(k1):
 
 # --- proofs that hold, and their certificates -------------------------------------------------------
 
-def _recheck(monkeypatch, cert: dict, conditions: Conditions):
-    """check_certificate with the rebuild hook it lacks for invariance obligations (it rebuilds
-    only the conditions B..y2): the obligation rebuilt by gebc.invariance from the record."""
-    import gebc.certificate as certificate
-    from gebc.invariance import rebuild_obligation
-
-    original = certificate.chart_expression
-    monkeypatch.setattr(certificate, "chart_expression", lambda c, name, mode: (rebuild_obligation(c, cert["invariance"])
-                                                                                 if name.startswith("invariance-") else original(c, name, mode)))
-    return check_certificate(cert, conditions=conditions)
-
-
 def _cert(proof, chart, kind: str, nodes, W, m=None, theta_S=None) -> dict:
     cert = certificate_dict(proof, chart)
     cert["invariance"] = {"obligation": kind, "theta_nodes": list(nodes), "W_nodes": list(W), "cap_slope": m, "theta_S": theta_S}
     return cert
 
 
-def test_a_lateral_piece_is_proven_and_its_certificate_rechecks(k1, monkeypatch):
+def test_a_lateral_piece_is_proven_and_its_certificate_rechecks(k1):
     a, b = 0.0, math.radians(1.0)
     piece = LateralChart(k1, 1, a, b, 2.0, 1.9)
     proof = prove(k1, Region(a, b, 1.9, 2.0), compiled=piece)
     assert proof.verified, str(proof)
     cert = _cert(proof, piece, "lateral", (a, b), (2.0, 1.9))
     assert cert["mode"] == "generic" and cert["condition"] == "invariance-lateral"
-    report = _recheck(monkeypatch, cert, k1)
+    report = check_certificate(cert, conditions=k1)
     assert report.ok, str(report)
     # the record names the piece: a certificate claiming a wider piece is rejected
     wider = _cert(proof, piece, "lateral", (a, b), (2.0, 1.95))
-    assert not _recheck(monkeypatch, wider, k1).ok
-    # without the hook, gebc check-certificate cannot rebuild the obligation (what is missing)
-    monkeypatch.undo()
-    assert "cannot rebuild" in check_certificate(cert, conditions=k1).message
+    assert not check_certificate(wider, conditions=k1).ok
+    # a record naming no known obligation cannot be rebuilt
+    cert["invariance"]["obligation"] = "sideways"
+    assert not check_certificate(cert, conditions=k1).ok
     # a widened piece (W above what the flow allows on this slice) is not proven
     bad = LateralChart(k1, 1, a, b, 2.0, 0.3)
     assert not prove(k1, Region(a, b, 0.3, 2.0), compiled=bad, max_boxes=200_000).verified
 
 
-def test_cap_chunk_is_proven_and_rechecks(k1, monkeypatch):
+def test_cap_chunk_is_proven_and_rechecks(k1):
     m, theta_S = 15.0, math.radians(30.0)
     chart = CapChart(k1, 30, m, theta_S)
     proof = prove(k1, Region(theta_S - math.radians(0.05), theta_S, 0.0, 0.6), compiled=chart)
     assert proof.verified, str(proof)
-    report = _recheck(monkeypatch, _cert(proof, chart, "cap", (0, 0), (0, 0), m, theta_S), k1)
+    report = check_certificate(_cert(proof, chart, "cap", (0, 0), (0, 0), m, theta_S), conditions=k1)
     assert report.ok, str(report)
+    # a steeper cap than the one proven is another obligation
+    assert not check_certificate(_cert(proof, chart, "cap", (0, 0), (0, 0), 2 * m, theta_S), conditions=k1).ok
 
 
 def test_generic_condition_refuses_foreign_symbols(k1):

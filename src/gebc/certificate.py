@@ -728,6 +728,18 @@ def chart_expression(conditions: Any, condition: str, mode: str) -> sp.Expr:
 CONDITION_REBUILDERS: dict[str, Callable[[Any, dict], sp.Expr]] = {}
 
 
+def _rebuild_invariance(conditions: Any, data: dict) -> sp.Expr:
+    """A forward-invariance obligation (``invariance-lateral`` / ``invariance-cap``), rebuilt by
+    gebc.invariance from the certificate's ``invariance`` record (the piece's nodes, or m and
+    theta_S): a certificate whose record was edited names another obligation and fails."""
+    from .invariance import rebuild_obligation  # noqa: PLC0415 - the model, imported only here
+
+    return rebuild_obligation(conditions, data.get("invariance") or {})
+
+
+CONDITION_REBUILDERS["invariance-"] = _rebuild_invariance
+
+
 def _rebuild(conditions: Any, data: dict, mode: str) -> sp.Expr:
     condition = str(data.get("condition"))
     for prefix, rebuild in CONDITION_REBUILDERS.items():
