@@ -334,3 +334,39 @@ def test_a_widened_set_is_left(k1, region):
     R0, W0 = sample_set(inv, 40, rng, "boundary")
     theta_t, xi_t, om_t = _fly(k1, inv, R0, W0, 0.3, 1e-3, "S-adversarial", 0)
     assert (inv.slack(theta_t, xi_t, om_t).min(axis=0) < -1e-3).any()
+
+
+@pytest.mark.skipif(not (ENVELOPE.parent / "invariant.json").exists(), reason="no certified invariant set stored")
+def test_envelope_invariant_option_records_S_in_json_summary_and_plot(tmp_path, monkeypatch):
+    """gebc envelope --invariant: S of each controller lands in envelope.json (and back), the
+    summary and the plot. The certification itself is replaced by the stored, proven sets (it is
+    minutes of work; the tests above prove its pieces)."""
+    import gebc.invariance as invariance
+    from typer.testing import CliRunner
+
+    from gebc.cli import app
+
+    stored = {c["controller"]: c for c in json.loads((ENVELOPE.parent / "invariant.json").read_text())["controllers"]}
+
+    class Stored:
+        def __init__(self, name):
+            self.name = name
+
+        def as_dict(self):
+            return stored[self.name]
+
+    calls = []
+    monkeypatch.setattr(invariance, "certify_invariant", lambda cond, env, settings, **kw: calls.append(env) or Stored(cond.controller.name))
+    small = tmp_path / "small.toml"
+    small.write_text(SCENARIO.read_text().replace("slices = 40", "slices = 3").replace("delta = 1e-3", "delta = 0.1"))
+    res = CliRunner().invoke(app, ["envelope", str(small), "--invariant", "--jobs", "1", "--no-progress", "-o", str(tmp_path / "out")])
+    assert res.exit_code == 0, res.output
+    assert [type(e).__name__ for e in calls] == ["EnvelopeResult", "EnvelopeResult"]  # S is sought under this very envelope
+    for name in ("K1", "K2"):
+        assert f"{name}: invariant set S Verified up to theta_S = {math.degrees(stored[name]['theta_S']):.2f} deg" in res.output
+    back = EnvelopeResult.load(tmp_path / "out" / "envelope.json")
+    assert back.invariant["K2"]["W"] == stored["K2"]["W"] and back.invariant["K1"]["area_ratio"] == stored["K1"]["area_ratio"]
+    assert (tmp_path / "out" / "envelope.png").stat().st_size > 0
+    # without the option, no S
+    plain = CliRunner().invoke(app, ["envelope", str(small), "--jobs", "1", "--no-progress", "--no-plot", "-o", str(tmp_path / "plain")])
+    assert plain.exit_code == 0 and "invariant" not in json.loads((tmp_path / "plain" / "envelope.json").read_text())

@@ -115,6 +115,7 @@ def envelope(
     dump_queries: Optional[Path] = typer.Option(None, help="write every Algorithm 1 query here as a dReal-dialect SMT-LIB2 file"),
     full_brackets: bool = typer.Option(False, "--full-brackets", help="bracket every slice's own limit within delta (the raw per-slice limits); default: early clip, a slice only proves what the monotone clip keeps (same envelope, less work)"),
     plot: bool = typer.Option(True, help="also write envelope.png / envelope.svg"),
+    invariant: bool = typer.Option(False, "--invariant", help="also certify a forward-invariant set S inside each envelope (gebc invariant: minutes per controller at N = 40)"),
     progress: bool = typer.Option(True, help="show a progress bar"),
 ) -> None:
     """Compute the certified safe flight envelope of every controller in SCENARIO."""
@@ -134,6 +135,11 @@ def envelope(
         with _workers_stop_on_interrupt():
             result = compute_envelope(sc.system, sc.barrier, sc.controllers, settings, out_dir=out_dir, jobs=jobs, scheduler=on,
                                       progress=progress, scenario={"name": sc.name, "path": str(scenario), **sc.source})
+            if invariant:
+                from .invariance import add_invariant_sets
+
+                add_invariant_sets(result, sc.system, sc.barrier, sc.controllers, jobs=jobs if on is None else 1, progress=progress)
+                result.save(out_dir)
     except (GebcError, ValueError, OSError) as err:
         _fail(err)
         return

@@ -845,6 +845,18 @@ def _grid(edges: np.ndarray, values: np.ndarray, coarsen: int) -> tuple[np.ndarr
     return nodes, upper, piece_min
 
 
+def add_invariant_sets(result: Any, system: Any, barrier: Any, controllers: Sequence[Any], settings: InvariantSettings = InvariantSettings(), *,
+                       jobs: int = 1, progress: bool = False) -> list[InvariantSet]:
+    """``gebc envelope --invariant``: certify S inside each controller's freshly computed envelope
+    and record it in ``result.invariant`` (JSON, summary and plot show it)."""
+    sets = []
+    for c in controllers:
+        inv = certify_invariant(Conditions(system, c, barrier), result, settings, jobs=jobs, progress=progress)
+        result.invariant[c.name] = json.loads(json.dumps(inv.as_dict(), default=_jsonable))
+        sets.append(inv)
+    return sets
+
+
 def certify_invariant(conditions: Conditions, envelope: Any, settings: InvariantSettings = InvariantSettings(), *,
                       jobs: int = 1, progress: bool = False, log: Any = None) -> InvariantSet:
     """Search a set S under ``envelope``'s staircase for ``conditions.controller`` and prove it

@@ -33,6 +33,11 @@ def plot_envelopes(result: Any, *, path: str | os.PathLike | None = None, ax: An
         curves.append((x, y))
     for k, (env, (x, y)) in enumerate(zip(result.envelopes, curves)):  # lines over all fills, distinct dashes where they coincide
         ax.plot(x, y, color=COLORS[k % len(COLORS)], linewidth=1.8, linestyle=LINESTYLES[k % len(LINESTYLES)], label=f"{env.name} ({env.output})")
+    for k, env in enumerate(result.envelopes):  # certified invariant sets (gebc envelope --invariant) inside the staircases
+        inv = getattr(result, "invariant", {}).get(env.name)
+        if inv and inv.get("verified"):
+            ax.fill_between(inv["theta_deg"], 0, inv["W"], facecolor="none", edgecolor=COLORS[k % len(COLORS)], hatch="///", linewidth=0, alpha=0.6)
+            ax.plot(inv["theta_deg"], inv["W"], color=COLORS[k % len(COLORS)], linewidth=1.0, label=f"{env.name}: invariant set S ({100 * inv['area_ratio']:.0f} % of the area)")
     b = result.barrier
     theta_hi = result.envelopes[0].theta_edges[-1]
     t = np.linspace(theta_hi / 400, theta_hi, 400)

@@ -119,6 +119,7 @@ class EnvelopeResult:
     envelopes: list[ControllerEnvelope]
     provenance: dict = field(default_factory=provenance)
     wall_seconds: float | None = None
+    invariant: dict = field(default_factory=dict)   # controller -> InvariantSet.as_dict() (gebc envelope --invariant)
 
     def __getitem__(self, name: str) -> ControllerEnvelope:
         for env in self.envelopes:
@@ -150,6 +151,10 @@ class EnvelopeResult:
             binds = "never" if m.cap_binds_from_deg is None else f"from {m.cap_binds_from_deg:.1f} deg"
             lines.append(f"{e.name}: certified area {m.area:.4f} rad^2/s ({m.cap_ratio:.1%} of the area under the cap), V = {at}; "
                          f"the cap binds {binds}")
+        for name, inv in self.invariant.items():
+            lines.append(f"{name}: invariant set S {inv['status']}" + (f" up to theta_S = {inv['theta_S'] * 180 / math.pi:.2f} deg, area {inv['area']:.4f} rad^2/s "
+                         f"= {100 * (inv['area_ratio'] or 0):.1f} % of the envelope's {inv['envelope_area']:.4f} ({inv['seconds']:.1f} s to certify)"
+                         if inv["verified"] else " (no set proven; see invariant in envelope.json)"))
         if any(s.limit == "clip" for e in self.envelopes for s in e.slices):
             lines.append("clip: the slice proved the value of an earlier slice and takes its predecessor's; its own limit is higher and "
                          "was not bracketed (widest bracket counts the other slices; gebc envelope --full-brackets brackets every slice)")
@@ -168,7 +173,8 @@ class EnvelopeResult:
     def as_dict(self) -> dict:
         return {"format": FORMAT, "provenance": self.provenance, "scenario": self.scenario, "settings": self.settings,
                 "barrier": self.barrier, "wall_seconds": self.wall_seconds,
-                "controllers": [{**e.as_dict(), "metrics": self.metrics(e.name).as_dict()} for e in self.envelopes]}
+                "controllers": [{**e.as_dict(), "metrics": self.metrics(e.name).as_dict()} for e in self.envelopes],
+                **({"invariant": self.invariant} if self.invariant else {})}
 
     def save(self, directory: str | os.PathLike) -> tuple[Path, Path]:
         """Write ``envelope.json`` and ``envelope.csv`` into ``directory``."""
@@ -197,7 +203,7 @@ class EnvelopeResult:
         if data.get("format") != FORMAT:
             raise ValueError(f"{p}: not a gebc envelope file (format {data.get('format')!r}, expected {FORMAT!r})")
         envs = [ControllerEnvelope(c["name"], c["output"], c["parameters"], [SliceResult(**s) for s in c["slices"]]) for c in data["controllers"]]
-        return cls(data["scenario"], data["settings"], data["barrier"], envs, data["provenance"], data.get("wall_seconds"))
+        return cls(data["scenario"], data["settings"], data["barrier"], envs, data["provenance"], data.get("wall_seconds"), data.get("invariant", {}))
 
     def plot(self, path: str | os.PathLike | None = None, *, ax: Any = None, title: str | None = None):
         """Fig. 1 of the paper; saves PNG and SVG when ``path`` (without or with suffix) is given."""
