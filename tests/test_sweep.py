@@ -209,3 +209,14 @@ def test_cli_sweep_errors_name_the_key(tmp_path):
         res = runner.invoke(app, ["sweep", str(REORDERED), "-o", str(tmp_path / "x"), *args])
         assert res.exit_code == 2 and needle in res.output, (args, res.output)
         assert not (tmp_path / "x" / "points").exists() or not list((tmp_path / "x" / "points").iterdir())
+
+
+def test_a_sobol_sweep_over_a_barrier_key_decides_every_controller():
+    params = [Parameter.parse("barrier.lambda1=10:30")]
+    result = run_sweep(REORDERED, params, samples=2, seed=5, settings=replace(TINY, slices=3), jobs=2, progress=False, reference=False)
+    values = sorted({r["barrier.lambda1"] for r in result.rows})
+    assert len(values) == 2 and all(10 <= v <= 30 for v in values)
+    assert sorted(r["controller"] for r in result.rows) == ["K1", "K1", "K2", "K2"]  # a barrier key touches every controller
+    # a larger lambda1 raises sqrt(lambda1 D), the envelope's start near theta = 0
+    first = {r["barrier.lambda1"]: r["v_at_5deg"] for r in result.rows if r["controller"] == "K2"}
+    assert first[values[1]] > first[values[0]]
