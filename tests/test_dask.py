@@ -1,20 +1,25 @@
 """Distributed execution on Dask: envelopes on a real scheduler with two worker processes and on a
 ``local:N`` cluster equal the local ones slice for slice, a run resumes across backends, a worker
 killed mid-run costs nothing (every task yielded exactly once), bad cluster specs are refused
-before any work, and an envelope job travels as bytes its workers unpickle once."""
+before any work, and an envelope job travels as bytes its workers unpickle once. Sweeps on the
+scheduler equal local ones row for row, survive a SIGKILLed worker without recomputing a cached
+point, and resume across backends."""
 
 from __future__ import annotations
 
+import math
 import os
 import pickle
 import re
 import shutil
 import signal
 import sys
+import threading
 import time
 from dataclasses import replace
 from pathlib import Path
 
+import pyarrow.parquet as pq
 import pytest
 
 pytest.importorskip("dask.distributed")
@@ -30,6 +35,7 @@ from gebc.envelope import EnvelopeJob, PackedJob, compute_envelope  # noqa: E402
 from gebc.errors import InputError  # noqa: E402
 from gebc.parallel import local_cluster_size, run_dynamic, run_tasks  # noqa: E402
 from gebc.results import EnvelopeResult  # noqa: E402
+from gebc.sweep import Parameter, SweepResult, SweepSettings, run_sweep  # noqa: E402
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 REORDERED = EXAMPLES / "paper-gains-reordered.toml"
@@ -278,3 +284,138 @@ def test_cli_cluster_without_dask(monkeypatch, tmp_path):
                    "--cluster", "pip install 'gebc[distributed]'")
     assert not out.exists()
 
+
+
+# --- sweeps ------------------------------------------------------------------------------------
+# a 2 x 2 grid over K2's gains and the scenario as given (scale 1, not on the grid): 5 distinct points
+SWEEP_SETTINGS = SweepSettings(slices=4, delta=0.3, step=False)
+GRID = [Parameter.parse("controllers.K2.kd.scale=0.9,1.1"), Parameter.parse("controllers.K2.kp.scale=0.9,1.1")]
+POINTS = 5
+
+
+def sweep(out_dir=None, parameters=GRID, **kw):
+    return run_sweep(REORDERED, parameters, settings=SWEEP_SETTINGS, out_dir=out_dir, progress=False, **kw)
+
+
+def _plain(value):
+    return "nan" if isinstance(value, float) and math.isnan(value) else value
+
+
+def sweep_rows(result: SweepResult) -> list[dict]:
+    """Every column of every row (the reference's too) but its run time; NaN made comparable."""
+    return [{k: _plain(v) for k, v in r.items() if k != "seconds"} for r in result.rows + result.reference]
+
+
+def point_files(out: Path) -> dict[str, tuple[int, bytes]]:
+    """``{name: (mtime_ns, content)}`` of the sweep's cached points."""
+    return {f.name: (f.stat().st_mtime_ns, f.read_bytes()) for f in sorted((out / "points").glob("*.json"))}
+
+
+def _scheduler_executions(dask_scheduler) -> int:
+    return sum(p.state_counts["memory"] for name, p in dask_scheduler.task_prefixes.items() if name.endswith("evaluate_task"))
+
+
+def cluster_executions(address: str) -> int:
+    """How many sweep points the cluster has computed so far (the scheduler's running count of
+    ``_evaluate_task`` results, recomputations included)."""
+    with Client(address) as client:
+        return client.run_on_scheduler(_scheduler_executions)
+
+
+@pytest.fixture(scope="module")
+def local_sweep(tmp_path_factory):
+    """The sweep run locally (2 forked processes), and its output directory."""
+    out = tmp_path_factory.mktemp("sweep-local") / "out"
+    result = sweep(out, jobs=2)
+    assert (result.computed, result.cached) == (POINTS, 0)
+    assert all(r["status"] == "ok" for r in result.rows + result.reference)
+    assert len({r["area"] for r in result.rows + result.reference}) == POINTS  # rows that are told apart
+    return result, out
+
+
+def test_sweep_on_scheduler_equals_local(dask_cluster, local_sweep, tmp_path):
+    local, _ = local_sweep
+    before = cluster_executions(dask_cluster.address)
+    remote = sweep(tmp_path / "out", scheduler=dask_cluster.address)
+    assert (remote.computed, remote.cached) == (POINTS, 0)
+    assert cluster_executions(dask_cluster.address) - before == POINTS  # decided by the workers
+    assert sweep_rows(remote) == sweep_rows(local)
+    assert len(point_files(tmp_path / "out")) == POINTS
+
+
+def test_sweep_survives_a_killed_worker(dask_cluster, local_sweep, tmp_path):
+    """SIGKILL a busy worker once the first point is cached: the sweep completes, every row ok and
+    equal to the local run's, and no point cached before the kill is written again."""
+    local, _ = local_sweep
+    out = tmp_path / "out"
+    addresses = [dask_cluster.worker_address(i) for i in range(2)]
+    state: dict = {}
+    done = threading.Event()
+
+    def kill_when_a_point_is_cached() -> None:
+        try:
+            with Client(dask_cluster.address) as watcher:
+                while not done.is_set():
+                    if (out / "points").is_dir() and any((out / "points").glob("*.json")):
+                        busy = [k for k, a in enumerate(addresses) if watcher.processing().get(a)]
+                        if busy:
+                            state["kept"] = point_files(out)  # before the kill: what must not change
+                            state["victim"] = busy[0]
+                            dask_cluster.kill_worker(busy[0])
+                            return
+                    time.sleep(0.02)
+        except BaseException as err:  # reported by the test below
+            state["error"] = err
+
+    killer = threading.Thread(target=kill_when_a_point_is_cached, daemon=True)
+    killer.start()
+    try:
+        result = sweep(out, scheduler=dask_cluster.address)
+    finally:
+        done.set()
+        killer.join(30)
+        if "victim" in state:
+            dask_cluster.restart_worker(state["victim"])
+    assert "error" not in state, state["error"]
+    assert "victim" in state, "no worker was killed: the sweep ended before a busy worker was seen"
+    kept = state["kept"]
+    assert 1 <= len(kept) < POINTS, "the worker was killed after the sweep's last point"
+    assert all(r["status"] == "ok" for r in result.rows + result.reference)
+    assert (result.computed, result.cached) == (POINTS, 0)
+    assert sweep_rows(result) == sweep_rows(local)
+    after = point_files(out)
+    assert len(after) == POINTS
+    assert {name: after[name] for name in kept} == kept  # not one finished point written again
+    # a rerun reads every point back and writes the same table
+    table = pq.read_table(out / "sweep.parquet")
+    again = sweep(out, scheduler=dask_cluster.address)
+    assert (again.computed, again.cached) == (0, POINTS)
+    assert again.table().equals(result.table()) and pq.read_table(out / "sweep.parquet").equals(table)
+    assert point_files(out) == after
+
+
+def test_sweep_resumes_across_backends(dask_cluster, local_sweep, tmp_path):
+    """Half the points cached by the local run, the rest decided on the cluster; then back."""
+    local, local_out = local_sweep
+    out = tmp_path / "out"
+    shutil.copytree(local_out, out)
+    for name in ("sweep.parquet", "sweep.csv", "sweep.json"):
+        (out / name).unlink()
+    by_point = {(r["controllers.K2.kd.scale"], r["controllers.K2.kp.scale"]): r["point"] for r in local.rows}
+    for kd in (0.9, 1.1):
+        (out / "points" / f"{by_point[(kd, 1.1)]}.json").unlink()  # kp.scale = 1.1 left to the cluster
+    before = cluster_executions(dask_cluster.address)
+    resumed = sweep(out, scheduler=dask_cluster.address)
+    assert (resumed.computed, resumed.cached) == (2, 3)
+    assert cluster_executions(dask_cluster.address) - before == 2
+    assert sweep_rows(resumed) == sweep_rows(local)
+    local_seconds = {r["point"]: r["seconds"] for r in local.rows + local.reference}
+    kept = sorted(p for p, s in {r["point"]: r["seconds"] for r in resumed.rows + resumed.reference}.items() if s == local_seconds[p])
+    assert kept == sorted({by_point[(0.9, 0.9)], by_point[(1.1, 0.9)], local.reference[0]["point"]})  # read back, not decided again
+    # and back: a point the cluster wrote and one the local run wrote, decided locally again
+    for point in ((0.9, 1.1), (0.9, 0.9)):
+        (out / "points" / f"{by_point[point]}.json").unlink()
+    back = sweep(out, jobs=2)
+    assert (back.computed, back.cached) == (2, 3)
+    assert sweep_rows(back) == sweep_rows(local)
+    assert pq.read_table(out / "sweep.parquet").drop(["seconds"]).equals(local.table().drop(["seconds"]))
