@@ -80,10 +80,12 @@ class Controller:
         R = np.asarray(R, dtype=float)
         Omega = np.asarray(Omega, dtype=float)
         shape = np.broadcast_shapes(R.shape[:-2], Omega.shape[:-1])
-        r = [np.broadcast_to(R[..., i // 3, i % 3], shape) for i in range(9)]
-        w = [np.broadcast_to(Omega[..., i], shape) for i in range(3)]
-        out = self._numeric(r, w)
-        return np.stack([np.broadcast_to(np.asarray(o, dtype=float), shape) for o in out], -1)
+        if R.shape[:-2] != shape:  # broadcast only what needs it (this runs at every integrator stage)
+            R = np.broadcast_to(R, shape + (3, 3))
+        if Omega.shape[:-1] != shape:
+            Omega = np.broadcast_to(Omega, shape + (3,))
+        out = self._numeric([R[..., i // 3, i % 3] for i in range(9)], [Omega[..., i] for i in range(3)])
+        return np.stack([o if np.shape(o) == shape else np.broadcast_to(np.asarray(o, dtype=float), shape) for o in out], -1)
 
 
 def _gain_vector(value: object, name: str) -> tuple[float, ...]:

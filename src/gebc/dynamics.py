@@ -34,8 +34,8 @@ DISTURBANCE_KINDS: tuple[str, ...] = ("none", "constant", "random", "adversarial
 def dexp_inverse(sigma: Array, omega: Array) -> Array:
     """``sigma'`` for ``R = R0 exp(hat(sigma))`` with ``R' = R hat(omega)``, truncated after the
     second bracket (enough for order 4): ``omega + sigma x omega / 2 + sigma x (sigma x omega) / 12``."""
-    c = np.cross(sigma, omega)
-    return omega + 0.5 * c + np.cross(sigma, c) / 12.0
+    c = so3.cross(sigma, omega)
+    return omega + 0.5 * c + so3.cross(sigma, c) / 12.0
 
 
 def rkmk4_step(field: VectorField, t: float, R: Array, y: Array, dt: float) -> tuple[Array, Array]:
@@ -96,7 +96,7 @@ class RigidBody:
 
     def angular_acceleration(self, W: Array, tau: Array, d: Array) -> Array:
         J = self.J
-        gyro = np.cross(W @ J.T, W)
+        gyro = so3.cross(W @ J.T, W)
         return (gyro + tau) @ self.J_inverse.T + d
 
     def torque(self, u: Array, output: str) -> Array:

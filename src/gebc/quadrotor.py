@@ -259,13 +259,6 @@ Reference = Hover | Waypoints | Circle
 
 # --- nominal cascade ------------------------------------------------------------------------
 
-def cross(a: Array, b: Array) -> Array:
-    """``a x b`` row by row for (N, 3) arrays (faster than ``np.cross`` on small batches)."""
-    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
-    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
-
-
 def desired_attitude(F_des: Array, yaw: float) -> Array:
     """``R_d = [b1 b2 b3]`` with ``b3 = F_des / |F_des|``, ``b2 = b3 x b1c / |.|`` and
     ``b1 = b2 x b3`` for the heading ``b1c = (cos yaw, sin yaw, 0)`` (batched, (N, 3) -> (N, 3, 3)).
@@ -274,11 +267,11 @@ def desired_attitude(F_des: Array, yaw: float) -> Array:
     norm = np.sqrt(np.einsum("ij,ij->i", F_des, F_des))[:, None]
     b3 = np.where(norm > 0, F_des / np.where(norm > 0, norm, 1.0), E3)
     b1c = np.array([math.cos(yaw), math.sin(yaw), 0.0])
-    b2 = cross(b3, np.broadcast_to(b1c, b3.shape))
+    b2 = so3.cross(b3, np.broadcast_to(b1c, b3.shape))
     n2 = np.sqrt(np.einsum("ij,ij->i", b2, b2))[:, None]
     fallback = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
     b2 = np.where(n2 > 1e-12, b2 / np.where(n2 > 1e-12, n2, 1.0), fallback)
-    b1 = cross(b2, b3)
+    b1 = so3.cross(b2, b3)
     return np.stack([b1, b2, b3], axis=-1)
 
 

@@ -23,6 +23,14 @@ def hat(v: ArrayLike) -> Array:
     )
 
 
+def cross(a: Array, b: Array) -> Array:
+    """``a x b`` over the last axis (broadcasting; several times faster than ``np.cross`` on
+    small batches, which is what the integrator's inner loop evaluates)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def vee(m: ArrayLike) -> Array:
     """Inverse of :func:`hat` (uses the skew part of ``m``: (m - m^T)/2)."""
     m = np.asarray(m, dtype=float)
