@@ -25,6 +25,14 @@ What is checked:
   ``y >= mu |Omega|^2 + c0 - g^T N^-1 g / 4 >= 0``.
 * **Verified, generic mode**: the expression is >= 0 on every 6-D leaf
   (theta, polar, azimuth, r, polar_w, azimuth_w).
+* **Verified, affine mode** (conditions affine in Omega whose coefficients depend on theta
+  alone, such as B and the cap condition y1 = Bdot + mu1 B): the certificate's c0(theta) and
+  g2(theta) are, symbolically (SymPy), the expression at Omega = 0 and the squared norm of its
+  gradient in (w1, w2, w3), the expression has no term of degree 2 in Omega, and on every 1-D
+  leaf of theta ``c0 - Vb sqrt(g2) >= 0``. Then for every xi and |Omega| <= Vb,
+  ``y = g.Omega + c0 >= c0 - |g| Vb >= 0``: the direction of Omega and xi are eliminated
+  exactly, which a box cover cannot do where the condition is tight along a whole sphere (the
+  cap at the top of an envelope slice).
 * **Coverage**: the leaves tile the chart exactly (see :func:`check_cover`).
 * **Refuted**: the expression is < 0 at the witness coordinates, which lie in the region.
 
@@ -43,6 +51,7 @@ and fails the check.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import time
@@ -393,8 +402,29 @@ class ArbProgram:
         return [v[i] for i in self.outputs]
 
 
+@functools.lru_cache(maxsize=256)
 def _parse(text: str) -> sp.Expr:
     return sp.sympify(text)
+
+
+#: Results that depend only on the texts of a certificate (parsed programs, symbolic
+#: identities) or on a conditions object and a chart (rebuilt conditions): computed once per
+#: process, so that the certificates of an envelope (one per slice, the same expressions) pay
+#: the symbolic work once. Keys are the exact texts, so a changed text is checked afresh.
+_MEMO: dict = {}
+_MEMO_MAX = 512
+
+
+def _memo(key: Any, compute: Callable[[], Any]) -> Any:
+    try:
+        return _MEMO[key]
+    except KeyError:
+        pass
+    value = compute()
+    if len(_MEMO) >= _MEMO_MAX:
+        _MEMO.clear()
+    _MEMO[key] = value
+    return value
 
 
 def _symbols(names: Sequence[str], expressions: Sequence[sp.Expr]) -> list[sp.Symbol]:
@@ -703,21 +733,41 @@ def scenario_conditions(scenario: dict, controller: str | None = None) -> Any:
         raise ValueError(f"the recorded scenario does not build: {err}") from None
 
 
+def _chart_expressions(conditions: Any, chart: str) -> dict:
+    """Every condition of ``conditions`` over the chart, and its srepr (cached per conditions
+    object: the memo keeps the object alive, so its id is not reused)."""
+    def build() -> tuple[Any, dict]:
+        t, p, a = _CHART_POINT
+        xi = _unit(p, a)
+        if chart == "quadratic":
+            exprs = conditions.expressions(t, xi, sp.Matrix(_CHART_W), sum(w**2 for w in _CHART_W))
+        else:
+            r, pw, aw = _CHART_GENERIC
+            exprs = conditions.expressions(t, xi, r * _unit(pw, aw), r**2)
+        return conditions, {k: (v, sp.srepr(v)) for k, v in exprs.items()}
+
+    return _memo(("chart", id(conditions), chart), build)[1]
+
+
+def warm_rebuilds(conditions: Any, names: Sequence[str] = ("y2",), charts: Sequence[str] = ("quadratic",)) -> None:
+    """Rebuild the conditions ``names`` of ``conditions`` on ``charts`` now (a process that
+    forks checkers calls this first, so that each worker inherits them)."""
+    for chart in charts:
+        exprs = _chart_expressions(conditions, chart)
+        missing_names = set(names) - set(exprs)
+        if missing_names:
+            raise ValueError(f"unknown conditions {sorted(missing_names)}")
+
+
 def chart_expression(conditions: Any, condition: str, mode: str) -> sp.Expr:
     """``conditions[condition]`` over the certificate's chart (its ``chart`` field):
     ``xi = (sin polar cos azimuth, sin polar sin azimuth, cos polar)`` and, in quadratic mode,
-    ``Omega = (w1, w2, w3)``, in generic mode ``Omega = r u(polar_w, azimuth_w)``."""
+    ``Omega = (w1, w2, w3)`` (also in affine mode), in generic mode ``Omega = r u(polar_w, azimuth_w)``."""
     from .conditions import CONDITION_NAMES  # noqa: PLC0415
 
     if condition not in CONDITION_NAMES:
         raise ValueError(f"condition {condition!r} is not one gebc can rebuild ({list(CONDITION_NAMES)})")
-    t, p, a = _CHART_POINT
-    xi = _unit(p, a)
-    if mode == "quadratic":
-        W = sp.Matrix(_CHART_W)
-        return conditions.expressions(t, xi, W, sum(w**2 for w in _CHART_W))[condition]
-    r, pw, aw = _CHART_GENERIC
-    return conditions.expressions(t, xi, r * _unit(pw, aw), r**2)[condition]
+    return _chart_expressions(conditions, "generic" if mode == "generic" else "quadratic")[condition][0]
 
 
 #: Rebuilders of conditions other than B..y2, by prefix of the certificate's ``condition``:
@@ -740,6 +790,10 @@ def _rebuild_invariance(conditions: Any, data: dict) -> sp.Expr:
 CONDITION_REBUILDERS["invariance-"] = _rebuild_invariance
 
 
+#: the conditions whose rebuilt srepr is cached (gebc.conditions.CONDITION_NAMES)
+CONDITION_NAMES_CACHED = ("B", "Bdot", "Bddot", "y1", "y2")
+
+
 def _rebuild(conditions: Any, data: dict, mode: str) -> sp.Expr:
     condition = str(data.get("condition"))
     for prefix, rebuild in CONDITION_REBUILDERS.items():
@@ -748,10 +802,10 @@ def _rebuild(conditions: Any, data: dict, mode: str) -> sp.Expr:
     return chart_expression(conditions, condition, mode)
 
 
-def _same_expression(text: str, expression: sp.Expr, rebuilt: sp.Expr) -> bool:
+def _same_expression(text: str, expression: sp.Expr, rebuilt: sp.Expr, rebuilt_text: str | None = None) -> bool:
     """The certificate's expression (srepr ``text``, parsed as ``expression``) is the rebuilt one:
     the same srepr, or (another SymPy's canonical form) a difference that expands to 0."""
-    if text == sp.srepr(rebuilt):
+    if text == (rebuilt_text if rebuilt_text is not None else sp.srepr(rebuilt)):
         return True
     return sp.expand(expression - rebuilt) == 0
 
@@ -770,7 +824,13 @@ def _rebuild_check(data: dict, expression: sp.Expr, mode: str, conditions: Any) 
         rebuilt = _rebuild(conditions, data, mode)
     except ValueError as err:
         return f"cannot rebuild the condition: {err}", ""
-    if not _same_expression(str(data["expression"]), expression, rebuilt):
+    text = str(data["expression"])
+    rebuilt_text = None
+    if condition in CONDITION_NAMES_CACHED and not any(condition.startswith(p) for p in CONDITION_REBUILDERS):
+        rebuilt_text = _chart_expressions(conditions, "generic" if mode == "generic" else "quadratic")[condition][1]
+    same = _memo(("same", text, rebuilt_text), lambda: _same_expression(text, expression, rebuilt, rebuilt_text)) if rebuilt_text is not None \
+        else _same_expression(text, expression, rebuilt)
+    if not same:
         return (f"the certificate's expression is not {condition} of {origin} "
                 "(rebuilt from the scenario: the expression, a gain or the model was edited)"), ""
     return None, f"{condition} rebuilt from {origin}: identical to the certificate's expression"
@@ -807,7 +867,7 @@ def _check(data: dict, max_splits: int, max_failures: int, conditions: Any = Non
     if data.get("format") != CERTIFICATE_FORMAT:
         report.message = f"not a gebc certificate (format {data.get('format')!r}, expected {CERTIFICATE_FORMAT!r})"
         return report
-    if mode not in ("quadratic", "generic"):
+    if mode not in ("quadratic", "generic", "affine"):
         report.message = f"unknown mode {mode!r}"
         return report
     region = data["region"]
@@ -818,7 +878,7 @@ def _check(data: dict, max_splits: int, max_failures: int, conditions: Any = Non
         return report
     expression = _parse(data["expression"])
     point_vars = _symbols(data["point_variables"], [expression])
-    expected = ["theta", "polar", "azimuth", "w1", "w2", "w3"] if mode == "quadratic" else ["theta", "polar", "azimuth", "r", "polar_w", "azimuth_w"]
+    expected = ["theta", "polar", "azimuth", "r", "polar_w", "azimuth_w"] if mode == "generic" else ["theta", "polar", "azimuth", "w1", "w2", "w3"]
     if [s.name for s in point_vars] != expected:
         report.message = f"point variables {[s.name for s in point_vars]} are not the {mode} chart's {expected}"
         return report
@@ -826,13 +886,15 @@ def _check(data: dict, max_splits: int, max_failures: int, conditions: Any = Non
     if why is not None:
         report.message = why
         return report
-    point = ArbProgram([expression], point_vars)
+    point = _memo(("point", str(data["expression"]), tuple(data["point_variables"])), lambda: ArbProgram([expression], point_vars))
 
     if status == "Refuted":
         return _check_witness(data, point, mode, (a, b, va, vb), report)
     if status != "Verified":
         report.message = f"status {status!r} makes no claim to check"
         return report
+    if mode == "affine":
+        return _check_affine(data, expression, point_vars[3:], (a, b, va, vb), report, max_splits, max_failures)
 
     leaves = data["leaves"]
     lo, hi = leaves["lo"], leaves["hi"]
@@ -856,11 +918,12 @@ def _check(data: dict, max_splits: int, max_failures: int, conditions: Any = Non
         if len(M) != 6 or len(g) != 3:
             report.message = f"quadratic form has {len(M)} M entries and {len(g)} g entries (expected 6 and 3)"
             return report
-        why = _quadratic_identity(expression, point_vars[3:], M, g, c0)
+        texts = (str(data["expression"]), tuple(map(str, q["M"])), tuple(map(str, q["g"])), str(q["c0"]), tuple(map(str, q["variables"])))
+        why = _memo(("quadratic", texts), lambda: _quadratic_identity(expression, point_vars[3:], M, g, c0))
         if why is not None:
             report.message = why
             return report
-        coef = ArbProgram([*M, *g, c0], _symbols(q["variables"], [*M, *g, c0]))
+        coef = _memo(("coef", texts), lambda: ArbProgram([*M, *g, c0], _symbols(q["variables"], [*M, *g, c0])))
         if [s.name for s in coef.variables] != ["theta", "polar", "azimuth"]:
             report.message = f"quadratic variables {q['variables']} are not (theta, polar, azimuth)"
             return report
@@ -924,6 +987,68 @@ def _generic_test(point: ArbProgram) -> Test:
     return _make_test(lambda values: point(values), ["condition"], [False], balls)
 
 
+def _affine_identity(expression: sp.Expr, w: Sequence[sp.Symbol], c0: sp.Expr, g2: sp.Expr) -> str | None:
+    """None if ``expression`` is affine in ``w`` with ``expression(w = 0) == c0`` and
+    ``|d expression / d w|^2 == g2`` identically (SymPy), else why not."""
+    zero = {v: 0 for v in w}
+    grad = [sp.diff(expression, v) for v in w]
+    if any(sp.expand(sp.diff(gi, v)) != 0 for gi in grad for v in w):
+        return "the certificate's expression is not affine in Omega (affine mode needs no term of degree 2 in w1, w2, w3)"
+    if sp.simplify(expression.subs(zero) - c0) != 0:
+        return "the certificate's c0 is not its expression at Omega = 0"
+    if sp.simplify(sum(gi**2 for gi in grad) - g2) != 0:
+        return "the certificate's g2 is not the squared norm of its expression's gradient in Omega"
+    return None
+
+
+def _check_affine(data: dict, expression: sp.Expr, w: Sequence[sp.Symbol], region: tuple[float, float, float, float], report: CheckReport,
+                  max_splits: int, max_failures: int) -> CheckReport:
+    """Affine mode: ``y = g(theta, xi).Omega + c0(theta)`` with ``|g|^2 = g2(theta)``, so the
+    smallest y over xi and va <= |Omega| <= vb is ``c0 - vb sqrt(g2)``, checked >= 0 on 1-D
+    leaves tiling the region's theta range."""
+    a, b, va, vb = region
+    aff = data["affine"]
+    c0, g2 = _parse(aff["c0"]), _parse(aff["g2"])
+    variables = _symbols(aff["variables"], [c0, g2])
+    if [s.name for s in variables] != ["theta"]:
+        report.message = f"affine variables {aff['variables']} are not (theta,): c0 and g2 must depend on theta alone"
+        return report
+    texts = (str(data["expression"]), str(aff["c0"]), str(aff["g2"]), tuple(map(str, aff["variables"])))
+    why = _memo(("affine", texts), lambda: _affine_identity(expression, w, c0, g2))
+    if why is not None:
+        report.message = why
+        return report
+    leaves = data["leaves"]
+    lo, hi = leaves["lo"], leaves["hi"]
+    report.leaves = len(lo)
+    covered, why = check_cover(lo, hi, [a], [b])
+    report.coverage = why
+    if not covered:
+        report.message = f"the leaves do not cover the region: {why}"
+        return report
+    # sqrt(g2) symbolically: SymPy writes sqrt(sin(theta)**2) as Abs(sin(theta)), a tighter enclosure
+    program = _memo(("affine-program", texts), lambda: ArbProgram([c0, sp.sqrt(g2)], variables))
+    top = arb(vb)
+
+    def evaluate(values: list) -> list:
+        c, r = program(values)
+        return [c - top * r]
+
+    test = _make_test(evaluate, ["c0 - Vb sqrt(g2)"], [False], lambda l, h: [ball(l[0], h[0])])
+    for i, (l, h) in enumerate(zip(lo, hi)):
+        reason, evaluated = _check_leaf(test, [float(v) for v in l], [float(v) for v in h], max_splits)
+        report.boxes += evaluated
+        report.leaves_split += evaluated > 1
+        if reason is not None:
+            report.failures.append(Failure(i, list(l), list(h), reason))
+            if len(report.failures) >= max_failures:
+                report.message = f"stopped after {len(report.failures)} failed leaves"
+                return report
+    report.ok = not report.failures
+    report.message = ("every leaf confirmed" if report.ok else f"{len(report.failures)} of {len(lo)} leaves could not be confirmed")
+    return report
+
+
 def _check_witness(data: dict, point: ArbProgram, mode: str, region: tuple[float, float, float, float], report: CheckReport) -> CheckReport:
     a, b, va, vb = region
     w = data.get("witness")
@@ -939,7 +1064,7 @@ def _check_witness(data: dict, point: ArbProgram, mode: str, region: tuple[float
     fail = lambda reason: report.failures.append(Failure(None, x, x, reason))  # noqa: E731
     if not a <= x[0] <= b:
         fail(f"theta = {x[0]!r} is outside the region [{a!r}, {b!r}]")
-    if mode == "quadratic":
+    if mode != "generic":  # Omega = (w1, w2, w3)
         n2 = sum(arb(v) * arb(v) for v in x[3:])
         if not (n2 >= arb(va) * arb(va) and n2 <= arb(vb) * arb(vb)):
             fail(f"|Omega|^2 in {n2} is not provably within [{va!r}^2, {vb!r}^2]")

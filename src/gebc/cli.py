@@ -116,6 +116,9 @@ def envelope(
     full_brackets: bool = typer.Option(False, "--full-brackets", help="bracket every slice's own limit within delta (the raw per-slice limits); default: early clip, a slice only proves what the monotone clip keeps (same envelope, less work)"),
     plot: bool = typer.Option(True, help="also write envelope.png / envelope.svg"),
     invariant: bool = typer.Option(False, "--invariant", help="also certify a forward-invariant set S inside each envelope (gebc invariant: minutes per controller at N = 40)"),
+    certificate: bool = typer.Option(False, "--certificate", help="also write re-checkable certificates of every slice's claims (y2, y1, B up to V_n; the counterexample at v_hi) "
+                                     "into OUT/certificates/, indexed in envelope.json; re-check with gebc check-certificate OUT/envelope.json "
+                                     "(off by default: at N = 40, delta = 1e-3 it took 1.4x the envelope's own time and 24 MB)"),
     progress: bool = typer.Option(True, help="show a progress bar"),
 ) -> None:
     """Compute the certified safe flight envelope of every controller in SCENARIO."""
@@ -140,6 +143,14 @@ def envelope(
 
                 add_invariant_sets(result, sc.system, sc.barrier, sc.controllers, jobs=jobs if on is None else 1, progress=progress)
                 result.save(out_dir)
+            uncertified = None
+            if certificate:
+                from .envelope_certificate import CertificationError, certify_envelope
+
+                try:
+                    certify_envelope(result, sc, out_dir, jobs=jobs if on is None else 1, progress=progress)
+                except CertificationError as err:
+                    uncertified = err
     except (GebcError, ValueError, OSError) as err:
         _fail(err)
         return
@@ -155,6 +166,13 @@ def envelope(
         result.plot(out_dir / "envelope")
     typer.echo(f"\nwrote {out_dir / 'envelope.json'}, {out_dir / 'envelope.csv'}" + (f", {out_dir / 'envelope.png'}, {out_dir / 'envelope.svg'}" if plot else ""))
     typer.echo(f"wall time {result.wall_seconds:.2f} s")
+    if certificate:
+        index = result.certificates
+        typer.echo(f"certificates: {index['files']} files, {index['leaves']} leaves, {index['bytes'] / 1e6:.1f} MB in {out_dir / index['directory']} "
+                   f"({index['wall_seconds']:.2f} s); re-check: gebc check-certificate {out_dir / 'envelope.json'}")
+        if uncertified is not None:
+            typer.secho(f"error: {uncertified}", fg=typer.colors.RED, err=True)
+            raise typer.Exit(1)
 
 
 @app.command()
@@ -322,13 +340,22 @@ def export_smt_command(
 
 @app.command("check-certificate")
 def check_certificate_command(
-    certificate: Path = typer.Argument(..., help="certificate JSON written by gebc verify --certificate"),
+    certificate: Path = typer.Argument(..., help="certificate JSON written by gebc verify --certificate, or an envelope.json (or its directory) "
+                                        "written by gebc envelope --certificate: every slice of every controller is re-checked"),
+    jobs: int = typer.Option(os.cpu_count() or 1, "--jobs", "-j", help="worker processes re-checking an envelope's slices in parallel (default: every core)"),
+    progress: bool = typer.Option(True, help="show a progress bar (envelopes)"),
 ) -> None:
-    """Re-check a certificate with python-flint's arb ball arithmetic (no code shared with the prover)."""
+    """Re-check a certificate, or every certificate of an envelope, with python-flint's arb ball
+    arithmetic (no code shared with the prover). Exit status 0 only when everything passes."""
     try:
+        _where_to_run(jobs, None, None)
         from .certificate import check_certificate  # needs python-flint (an extra)
+        from .envelope_certificate import check_envelope, is_envelope_file
 
-        report = check_certificate(certificate)
+        if is_envelope_file(certificate):
+            report = check_envelope(certificate, jobs=jobs, progress=progress)
+        else:
+            report = check_certificate(certificate)
     except (OSError, ValueError, KeyError) as err:
         _fail(err)
         return

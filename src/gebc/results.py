@@ -120,6 +120,7 @@ class EnvelopeResult:
     provenance: dict = field(default_factory=provenance)
     wall_seconds: float | None = None
     invariant: dict = field(default_factory=dict)   # controller -> InvariantSet.as_dict() (gebc envelope --invariant)
+    certificates: dict = field(default_factory=dict)  # the index of the envelope's certificates (gebc envelope --certificate)
 
     def __getitem__(self, name: str) -> ControllerEnvelope:
         for env in self.envelopes:
@@ -174,7 +175,8 @@ class EnvelopeResult:
         return {"format": FORMAT, "provenance": self.provenance, "scenario": self.scenario, "settings": self.settings,
                 "barrier": self.barrier, "wall_seconds": self.wall_seconds,
                 "controllers": [{**e.as_dict(), "metrics": self.metrics(e.name).as_dict()} for e in self.envelopes],
-                **({"invariant": self.invariant} if self.invariant else {})}
+                **({"invariant": self.invariant} if self.invariant else {}),
+                **({"certificates": self.certificates} if self.certificates else {})}
 
     def save(self, directory: str | os.PathLike) -> tuple[Path, Path]:
         """Write ``envelope.json`` and ``envelope.csv`` into ``directory``."""
@@ -203,7 +205,8 @@ class EnvelopeResult:
         if data.get("format") != FORMAT:
             raise ValueError(f"{p}: not a gebc envelope file (format {data.get('format')!r}, expected {FORMAT!r})")
         envs = [ControllerEnvelope(c["name"], c["output"], c["parameters"], [SliceResult(**s) for s in c["slices"]]) for c in data["controllers"]]
-        return cls(data["scenario"], data["settings"], data["barrier"], envs, data["provenance"], data.get("wall_seconds"), data.get("invariant", {}))
+        return cls(data["scenario"], data["settings"], data["barrier"], envs, data["provenance"], data.get("wall_seconds"), data.get("invariant", {}),
+                   data.get("certificates", {}))
 
     def plot(self, path: str | os.PathLike | None = None, *, ax: Any = None, title: str | None = None):
         """Fig. 1 of the paper; saves PNG and SVG when ``path`` (without or with suffix) is given."""

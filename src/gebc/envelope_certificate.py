@@ -1,0 +1,656 @@
+"""Re-checkable certificates of a whole envelope (``gebc envelope --certificate``) and their
+re-check (``gebc check-certificate out/NAME/envelope.json``).
+
+What an envelope claims, per controller and slice n (theta in [theta_lo, theta_hi]):
+
+* ``V_n > 0`` (its clipped ``value``): every state with |Omega| <= V_n satisfies the three
+  conditions of Theorem 1. Three single-query certificates (:mod:`gebc.certificate`'s format),
+  each over exactly theta in [theta_lo, theta_hi], |Omega| in [0, V_n]:
+
+  - ``y2``: the prover's leaves and dual multipliers (:func:`gebc.prover.prove`, quadratic mode;
+    generic mode for laws not quadratic in Omega);
+  - ``y1`` (the forward-invariance cap) and ``B``: *affine mode*. Both are affine in Omega with
+    coefficients depending on theta alone (``y1 = mu1 B - sin(theta) xi.Omega``), so the smallest
+    value over xi and |Omega| <= V is ``c0(theta) - V sqrt(g2(theta))``, proven on 1-D leaves of
+    theta. A box cover of (theta, xi) cannot prove y1 where the envelope needs it: on a slice
+    limited by the cap, V_n is the cap at theta_hi rounded down, so y1 is tight (to a few ulps)
+    along the whole sphere of xi at theta_hi (measured: the prover is Inconclusive there after
+    300 000 boxes, and already needs 32 000 boxes at 99 % of the cap).
+    Leaves that float intervals cannot decide (the last ulps at theta_hi; ``tight`` in the
+    certificate's statistics) are kept for the checker, whose 80-bit balls decide them.
+
+* ``v_hi`` (when set): a proven counterexample at |Omega| <= v_hi on the slice. A ``Refuted``
+  certificate over theta in [theta_lo, theta_hi], |Omega| in [0, v_hi], whose witness is the
+  slice's own counterexample (its Omega scaled down by a few ulps if its float norm rounds
+  below v_hi's), re-enclosed; a slice without a stored witness is refuted by the prover.
+  A ``barrier`` slice (B < 0 on it) is refuted on B.
+
+* ``V_n = 0``: nothing is claimed to be safe (v_lo = 0 means that not even |Omega| = 0 was
+  proven, or the clip took the value of a predecessor with nothing proven): no Verified
+  certificate, only the refutation when v_hi is set.
+
+Every certificate is a normal certificate file (``gebc check-certificate FILE`` re-checks it
+alone), with the scenario record and the controller. ``envelope.json`` gets an index
+(``certificates``: per controller and slice the files and the region each claims), and
+:func:`check_envelope` re-checks an envelope from it, with arb only (:mod:`gebc.certificate`):
+the claims are read from the envelope's own slices (not from the index), every slice of every
+controller must carry the certificates its claims need, each certificate's region must be
+exactly the claim's, and each condition is rebuilt from the scenario recorded in envelope.json
+(not from the certificates' own records), so a raised V, a deleted leaf or file, or an edited gain
+fails with its reason.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from fractions import Fraction
+from pathlib import Path
+from typing import Any, Sequence
+
+from .errors import GebcError
+from .results import FORMAT as ENVELOPE_FORMAT
+from .results import atomic_write, provenance
+
+__all__ = ["certify_envelope", "check_envelope", "affine_form", "prove_affine", "affine_certificate_dict", "EnvelopeCheck", "SliceCheck",
+           "CertificationError", "INDEX_FORMAT", "is_envelope_file"]
+
+INDEX_FORMAT = "gebc-envelope-certificates/1"
+CERTIFICATE_FORMAT = "gebc-certificate/1"
+#: the conditions a slice with V_n > 0 needs, in the order they are written and checked
+VERIFIED_CONDITIONS = ("y2", "y1", "B")
+AFFINE_CONDITIONS = ("y1", "B")
+DIRECTORY = "certificates"
+
+
+class CertificationError(GebcError):
+    """Some claim of the envelope could not be certified (the index and the other files are
+    written; the listed slices lack a certificate, and their re-check fails)."""
+
+    def __init__(self, problems: Sequence[str]):
+        self.problems = list(problems)
+        super().__init__(f"{len(self.problems)} envelope claims could not be certified: " + "; ".join(self.problems[:5])
+                         + (" ..." if len(self.problems) > 5 else ""))
+
+
+# ------------------------------------------------------------------------------------------
+# affine mode: B and y1
+# ------------------------------------------------------------------------------------------
+@dataclass
+class AffineForm:
+    """``condition = g(theta, xi).Omega + c0(theta)`` with ``|g|^2 = g2(theta)``, over the
+    quadratic chart (theta, polar, azimuth, w1, w2, w3)."""
+
+    condition: str
+    expression: Any  # sympy, over the chart
+    c0: Any          # sympy, over theta
+    g2: Any
+    theta: Any       # the theta Symbol
+
+
+def affine_form(conditions: Any, name: str) -> AffineForm:
+    """The affine form of ``conditions[name]`` (B, y1); ValueError if the condition is not
+    affine in Omega with theta-only c0 and |g|^2."""
+    import sympy as sp
+
+    from .prover import QuadraticCondition
+
+    q = QuadraticCondition.try_compile(conditions, name)
+    if q is None:
+        raise ValueError(f"{name} is not quadratic in Omega")
+    exprs = q.coefficient_program.expressions
+    if any(sp.simplify(m) != 0 for m in exprs[:6]):
+        raise ValueError(f"{name} is not affine in Omega")
+    theta = q.variables[0]
+    c0 = exprs[9]
+    g2 = sum(x**2 for x in exprs[6:9])
+    c0 = c0 if c0.free_symbols <= {theta} else sp.simplify(c0)
+    g2 = sp.simplify(g2)
+    if not (c0.free_symbols <= {theta} and g2.free_symbols <= {theta}):
+        raise ValueError(f"{name}: its value at Omega = 0 or the norm of its gradient in Omega depends on more than theta")
+    return AffineForm(name, q.expression, c0, g2, theta)
+
+
+@dataclass
+class AffineProof:
+    """Outcome of :func:`prove_affine`: Verified with 1-D leaves of theta, or Refuted (a theta
+    where ``c0 - V sqrt(g2) < 0`` rigorously), or Inconclusive (leaf budget)."""
+
+    status: str
+    condition: str
+    region: Any
+    leaves_lo: list
+    leaves_hi: list
+    tight: int
+    boxes: int
+    seconds: float
+    message: str = ""
+
+    @property
+    def verified(self) -> bool:
+        return self.status == "Verified"
+
+
+def prove_affine(form: AffineForm, region: Any, *, min_width: float = 1e-12, max_boxes: int = 100_000) -> AffineProof:
+    """Prove ``form.condition >= 0`` on ``region`` (theta x every xi x |Omega| <= omega_hi) by
+    a 1-D branch and bound of ``c0 - omega_hi sqrt(g2)`` over theta with gebc's intervals
+    (natural extension and mean-value form). A leaf narrower than ``min_width`` (relative to
+    the theta range, at least 1e-300) that floats can neither prove nor refute is kept and
+    counted ``tight``: it is where the claim is tight to rounding (the cap at theta_hi), left
+    to the checker's 80-bit balls."""
+    import numpy as np
+    import sympy as sp
+
+    from . import gradients, intervals
+    from .evaluators import Program
+    from .intervals import Interval
+    from .prover import _centres, mean_value
+
+    start = time.perf_counter()
+    h = form.c0 - sp.Rational(region.omega_hi) * sp.sqrt(form.g2)  # the float V is a rational exactly
+    program = Program([h], (form.theta,))
+    width = max(min_width * (region.theta_hi - region.theta_lo), 1e-300)
+    lo, hi = np.array([[region.theta_lo]]), np.array([[region.theta_hi]])
+    out_lo: list = []
+    out_hi: list = []
+    tight = boxes = 0
+    while len(lo):
+        boxes += len(lo)
+        if boxes > max_boxes:
+            return AffineProof("Inconclusive", form.condition, region, [], [], tight, boxes, time.perf_counter() - start,
+                               f"{max_boxes} boxes of theta spent")
+        mid, offsets = _centres(lo, hi)
+        with np.errstate(all="ignore"):
+            (g,) = program.run(gradients, gradients.Gradient.variables(lo, hi))
+            (centre,) = program.run(intervals, [Interval(mid[:, 0])])
+            if not isinstance(g, gradients.Gradient):  # h constant in theta
+                g = gradients.Gradient(g, Interval(np.zeros((len(lo), 1))))
+            centre = Interval(np.broadcast_to(centre.lo, (len(lo),)), np.broadcast_to(centre.hi, (len(lo),)))
+            lower = mean_value(g, centre, offsets).lower
+        if (centre.hi < 0).any():
+            i = int(np.argmax(centre.hi < 0))
+            return AffineProof("Refuted", form.condition, region, [], [], tight, boxes, time.perf_counter() - start,
+                               f"{form.condition} < 0 at theta = {mid[i, 0]!r}, |Omega| = {region.omega_hi!r} (c0 - V sqrt(g2) <= {centre.hi[i]!r})")
+        proven = lower >= 0
+        small = ~proven & (hi[:, 0] - lo[:, 0] <= width)
+        keep = proven | small
+        out_lo += lo[keep].tolist()
+        out_hi += hi[keep].tolist()
+        tight += int(small.sum())
+        rest = ~keep
+        lo, hi = lo[rest], hi[rest]
+        m = 0.5 * (lo[:, 0] + hi[:, 0])
+        lo, hi = np.concatenate([lo, m[:, None]]), np.concatenate([m[:, None], hi])
+    order = np.argsort([x[0] for x in out_lo], kind="stable")
+    out_lo, out_hi = [out_lo[i] for i in order], [out_hi[i] for i in order]
+    return AffineProof("Verified", form.condition, region, out_lo, out_hi, tight, boxes, time.perf_counter() - start,
+                       f"every state satisfies {form.condition} >= 0" + (f" ({tight} leaves tight to rounding)" if tight else ""))
+
+
+def affine_certificate_dict(proof: AffineProof, form: AffineForm, scenario: dict | None = None) -> dict:
+    """A certificate (:mod:`gebc.certificate`'s format, mode ``affine``) of a Verified
+    :func:`prove_affine`."""
+    import sympy as sp
+
+    if not proof.verified:
+        raise ValueError(f"only a Verified affine proof has a certificate, not {proof.status}")
+    names = ["theta", "polar", "azimuth", "w1", "w2", "w3"]
+    return {
+        "format": CERTIFICATE_FORMAT,
+        "status": proof.status,
+        "condition": proof.condition,
+        "mode": "affine",
+        "region": proof.region.as_dict(),
+        "box_coordinates": ["theta"],
+        "point_variables": names,
+        "expression": sp.srepr(form.expression),
+        "chart": "xi = (sin(polar) cos(azimuth), sin(polar) sin(azimuth), cos(polar)); Omega = (w1, w2, w3)",
+        "affine": {"variables": ["theta"], "c0": sp.srepr(form.c0), "g2": sp.srepr(form.g2),
+                   "claim": "condition = g.Omega + c0(theta), |g|^2 = g2(theta); c0 - Vb sqrt(g2) >= 0 on every leaf"},
+        "leaves": {"lo": proof.leaves_lo, "hi": proof.leaves_hi, "mu": None},
+        "statistics": {"boxes": proof.boxes, "seconds": proof.seconds, "tight": proof.tight},
+        "scenario": scenario or {},
+        "provenance": provenance(),
+    }
+
+
+# ------------------------------------------------------------------------------------------
+# certification
+# ------------------------------------------------------------------------------------------
+@dataclass
+class _Context:
+    """One controller's compiled conditions, shared by forked workers."""
+
+    conditions: Any
+    y2: Any
+    affine: dict
+    barrier: Any
+    record: dict
+    box_width: float
+    max_boxes: int
+    directory: Path
+    base: Path
+    _compiled_b: Any = None
+
+    def compiled_b(self) -> Any:
+        if self._compiled_b is None:
+            from .prover import compile_condition
+
+            self._compiled_b = compile_condition(self.conditions, "B")
+        return self._compiled_b
+
+
+_CONTEXTS: dict[str, _Context] = {}
+
+
+def _safe(name: str) -> str:
+    return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in name)
+
+
+def _norm_at_most(omega: Sequence[float], bound: float) -> bool:
+    """|omega| <= bound, exactly (rational arithmetic)."""
+    return sum(Fraction(float(w)) ** 2 for w in omega) <= Fraction(float(bound)) ** 2
+
+
+def _refute(ctx: _Context, record: dict, region: Any) -> tuple[Any, Any, str]:
+    """(Proof, compiled condition, how) refuting the slice's claim v_hi on ``region``."""
+    import numpy as np
+
+    from .prover import Proof, QuadraticCondition, Status, Witness, prove
+
+    if record.get("limit") == "barrier":
+        rc = ctx.compiled_b()
+        return prove(ctx.conditions, region, ctx.box_width, compiled=rc, max_boxes=ctx.max_boxes, keep_leaves=False), rc, "prover (B)"
+    rc = ctx.y2
+    w = record.get("witness")
+    if w:
+        x = np.array([float(v) for v in w["coordinates"]])
+        quadratic = isinstance(rc, QuadraticCondition)
+        for _ in range(8):  # a float norm that rounds below v_hi: pull Omega in by a few ulps
+            inside = _norm_at_most(x[3:6], region.omega_hi) if quadratic else region.omega_lo <= x[3] <= region.omega_hi
+            if inside or not quadratic:
+                break
+            x[3:6] *= 1 - 2.0**-50
+        inside = region.theta_lo <= x[0] <= region.theta_hi and (_norm_at_most(x[3:6], region.omega_hi) if quadratic
+                                                                    else region.omega_lo <= x[3] <= region.omega_hi)
+        enc = rc.enclose_points(x[None, :])
+        if inside and enc.hi[0] < 0:
+            witness = Witness.from_probe(rc, x, (float(enc.lo[0]), float(enc.hi[0])))
+            mode = "quadratic" if quadratic else "generic"
+            return (Proof(Status.REFUTED, rc.name, region, "the envelope's counterexample, re-enclosed", mode, tuple(rc.coordinates), witness),
+                    rc, "the slice's witness")
+    return prove(ctx.conditions, region, ctx.box_width, compiled=rc, max_boxes=ctx.max_boxes, keep_leaves=False), rc, "prover"
+
+
+def _write(path: Path, data: dict) -> int:
+    text = json.dumps(data)
+    atomic_write(path, text)
+    return len(text.encode())
+
+
+def _certify_slice(name: str, record: dict) -> dict:
+    """Write the certificates of one slice of controller ``name``; its index entry."""
+    from .prover import Region, prove
+    from .results import certificate_dict
+
+    ctx = _CONTEXTS[name]
+    start = time.perf_counter()
+    index, a, b = int(record["index"]), float(record["theta_lo"]), float(record["theta_hi"])
+    value, v_hi = record.get("value"), record.get("v_hi")
+    stem = f"{_safe(name)}-{index:04d}"
+    entry: dict[str, Any] = {"slice": index, "theta": [a, b], "value": value, "v_hi": v_hi, "files": {}, "leaves": {}, "problems": []}
+    size = 0
+    scenario = {**ctx.record, "controller": name}
+    if value is not None and value > 0:
+        region = Region(a, b, 0.0, float(value))
+        entry["claims"] = {"verified": {"theta": [a, b], "omega": [0.0, float(value)], "conditions": list(VERIFIED_CONDITIONS)}}
+        for cond in VERIFIED_CONDITIONS:
+            path = ctx.directory / f"{stem}-{cond}.json"
+            if cond == "y2":
+                proof = prove(ctx.conditions, region, ctx.box_width, compiled=ctx.y2, max_boxes=ctx.max_boxes, keep_leaves=True)
+                data = certificate_dict(proof, ctx.y2, scenario) if proof.verified else None
+                leaves = len(proof.leaves_lo)
+            else:
+                proof = prove_affine(ctx.affine[cond], region)
+                data = affine_certificate_dict(proof, ctx.affine[cond], scenario) if proof.verified else None
+                leaves = len(proof.leaves_lo)
+            if data is None:
+                entry["problems"].append(f"{name} slice {index}: {cond} >= 0 for |Omega| <= {value!r} not proven ({proof.status}: {proof.message})")
+                continue
+            size += _write(path, data)
+            entry["files"][cond] = path.relative_to(ctx.base).as_posix()
+            entry["leaves"][cond] = leaves
+    else:
+        entry["claims"] = {"verified": None}
+    if v_hi is not None:
+        region = Region(a, b, 0.0, float(v_hi))
+        proof, rc, how = _refute(ctx, record, region)
+        entry["claims"]["refuted"] = {"theta": [a, b], "omega": [0.0, float(v_hi)]}
+        if proof.refuted:
+            path = ctx.directory / f"{stem}-refuted-{proof.condition}.json"
+            size += _write(path, certificate_dict(proof, rc, scenario))
+            entry["files"]["refutation"] = path.relative_to(ctx.base).as_posix()
+            entry["refuted_by"] = how
+        else:
+            entry["problems"].append(f"{name} slice {index}: no counterexample with |Omega| <= {v_hi!r} ({proof.status}: {proof.message})")
+    entry["bytes"] = size
+    entry["seconds"] = time.perf_counter() - start
+    return entry
+
+
+def certify_envelope(result: Any, scenario: Any = None, out_dir: str | os.PathLike | None = None, *, jobs: int = 1, progress: bool = False) -> list[Path]:
+    """Certificates of every claim of ``result`` (an :class:`~gebc.results.EnvelopeResult`),
+    written under ``out_dir/certificates/``; the index goes into ``result.certificates`` and
+    ``out_dir/envelope.json`` (and .csv) is written again. Returns the certificate files.
+
+    ``scenario``: the :class:`~gebc.config.Scenario` the envelope was computed for (default:
+    rebuilt from ``result.scenario``, the record the certificates carry and the checker
+    rebuilds from). ``jobs``: local worker processes, one slice each. Raises
+    :class:`CertificationError` (after writing everything else) if a claim could not be
+    certified."""
+    from tqdm.auto import tqdm
+
+    from .conditions import Conditions
+    from .config import scenario_from_dict
+    from .parallel import run_tasks
+    from .prover import compile_condition
+
+    if out_dir is None:
+        raise ValueError("certify_envelope needs out_dir, the directory of envelope.json")
+    base = Path(out_dir)
+    directory = base / DIRECTORY
+    directory.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    record = dict(result.scenario or {})
+    if scenario is None:
+        scenario = scenario_from_dict({k: v for k, v in record.items() if k not in ("path", "controller")}, record.get("path"))
+    settings = result.settings
+    names = [e.name for e in result.envelopes]
+    for env in result.envelopes:
+        c = scenario.controller(env.name)
+        cond = Conditions(scenario.system, c, scenario.barrier)
+        _CONTEXTS[env.name] = _Context(cond, compile_condition(cond, "y2"), {k: affine_form(cond, k) for k in AFFINE_CONDITIONS}, scenario.barrier,
+                                       record, float(settings.get("box_width", 1e-7)), int(settings.get("max_boxes", 2_000_000)), directory, base)
+    tasks = [(env.name, s.as_dict()) for env in result.envelopes for s in env.slices]
+    # the slowest slices (most y2 boxes when the envelope was computed) first: better balance
+    tasks.sort(key=lambda t: -float(t[1].get("seconds") or 0.0))
+    entries: dict[str, dict[int, dict]] = {n: {} for n in names}
+    bar = tqdm(total=len(tasks), desc="certificates", unit="slice", disable=not progress)
+    try:
+        for args, entry in run_tasks(_certify_slice, tasks, jobs=jobs):
+            entries[args[0]][entry["slice"]] = entry
+            bar.update(1)
+    finally:
+        bar.close()
+        for n in names:
+            _CONTEXTS.pop(n, None)
+    problems = [p for n in names for e in entries[n].values() for p in e.pop("problems")]
+    paths = [base / f for n in names for e in entries[n].values() for f in e["files"].values()]
+    controllers = {}
+    for n in names:
+        rows = [entries[n][k] for k in sorted(entries[n])]
+        controllers[n] = {"slices": rows, "leaves": sum(sum(r["leaves"].values()) for r in rows), "bytes": sum(r["bytes"] for r in rows),
+                          "seconds": sum(r["seconds"] for r in rows)}
+    result.certificates = {
+        "format": INDEX_FORMAT,
+        "directory": DIRECTORY,
+        "files": len(paths),
+        "bytes": sum(c["bytes"] for c in controllers.values()),
+        "leaves": sum(c["leaves"] for c in controllers.values()),
+        "wall_seconds": time.perf_counter() - start,
+        "jobs": jobs,
+        "problems": problems,
+        "claims": "V_n > 0: y2, y1 and B >= 0 on theta in [theta_lo, theta_hi], |Omega| <= V_n; v_hi: a counterexample with |Omega| <= v_hi; "
+                  "V_n = 0: nothing claimed safe",
+        "controllers": controllers,
+    }
+    result.save(base)
+    if problems:
+        raise CertificationError(problems)
+    return paths
+
+
+# ------------------------------------------------------------------------------------------
+# the re-check (arb only: gebc.certificate)
+# ------------------------------------------------------------------------------------------
+@dataclass
+class SliceCheck:
+    """The re-check of one slice's certificates."""
+
+    controller: str
+    index: int
+    theta: tuple[float, float]
+    ok: bool
+    certificates: int = 0
+    leaves: int = 0
+    boxes: int = 0
+    seconds: float = 0.0
+    reasons: list[str] = field(default_factory=list)
+
+
+@dataclass
+class EnvelopeCheck:
+    """Outcome of :func:`check_envelope`."""
+
+    path: str
+    ok: bool
+    slices: list[SliceCheck] = field(default_factory=list)
+    problems: list[str] = field(default_factory=list)  # not of one slice: a missing index, a controller without slices, ...
+    controllers: list[str] = field(default_factory=list)
+    wall_seconds: float = 0.0
+    jobs: int = 1
+
+    @property
+    def failures(self) -> list[SliceCheck]:
+        return [s for s in self.slices if not s.ok]
+
+    def __str__(self) -> str:
+        lines = []
+        for name in self.controllers:
+            mine = [s for s in self.slices if s.controller == name]
+            good = sum(s.ok for s in mine)
+            lines.append(f"{name}: {good}/{len(mine)} slices checked OK, {sum(s.certificates for s in mine)} certificates, "
+                         f"{sum(s.leaves for s in mine)} leaves ({sum(s.boxes for s in mine)} boxes evaluated), "
+                         f"{sum(s.seconds for s in mine):.1f} s of checking")
+            for s in mine:
+                if not s.ok:
+                    where = f"theta [{math.degrees(s.theta[0]):.2f}, {math.degrees(s.theta[1]):.2f}] deg"
+                    for reason in s.reasons[:4]:
+                        lines.append(f"  FAIL {name} slice {s.index} ({where}): {reason}")
+                    if len(s.reasons) > 4:
+                        lines.append(f"  ... and {len(s.reasons) - 4} more reasons for slice {s.index}")
+        for p in self.problems:
+            lines.append(f"FAIL {p}")
+        verdict = ("envelope certificate OK: every claim of every slice of every controller re-checked with arb"
+                   if self.ok else f"envelope certificate REJECTED: {len(self.failures)} slices failed" + (f", {len(self.problems)} other problems" if self.problems else ""))
+        lines.append(f"{verdict} ({self.path}; {self.wall_seconds:.1f} s wall, {self.jobs} jobs)")
+        return "\n".join(lines)
+
+
+#: controller -> conditions rebuilt from envelope.json's scenario (inherited by forked workers)
+_CHECK_CONDITIONS: dict[str, Any] = {}
+
+
+def is_envelope_file(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is an envelope.json (or a directory holding one) rather than a single
+    certificate."""
+    p = Path(path)
+    if p.is_dir():
+        return (p / "envelope.json").is_file()
+    try:
+        with open(p) as f:
+            head = f.read(4096)
+    except OSError:
+        return False
+    return f'"format": "{ENVELOPE_FORMAT}"' in head or f'"format":"{ENVELOPE_FORMAT}"' in head
+
+
+def _same(a: Any, b: Sequence[float]) -> bool:
+    try:
+        return [float(x) for x in a] == [float(x) for x in b]
+    except (TypeError, ValueError):
+        return False
+
+
+def _check_one(conditions: Any, base: Path, rel: Any, status: str, allowed: Sequence[str], theta: list[float], omega: list[float],
+               max_splits: int, out: SliceCheck, what: str) -> None:
+    from .certificate import check_certificate
+
+    if not isinstance(rel, str) or not rel:
+        out.reasons.append(f"{what}: no certificate in the index")
+        return
+    path = base / rel
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        out.reasons.append(f"{what}: certificate file {rel} is missing")
+        return
+    except (OSError, ValueError) as err:
+        out.reasons.append(f"{what}: certificate file {rel} cannot be read: {err}")
+        return
+    out.certificates += 1
+    if not isinstance(data, dict):
+        out.reasons.append(f"{what}: {rel} is not a certificate")
+        return
+    if data.get("status") != status or data.get("condition") not in allowed:
+        out.reasons.append(f"{what}: {rel} is a {data.get('status')} certificate of {data.get('condition')!r}, expected {status} of {' or '.join(allowed)}")
+        return
+    region = data.get("region") or {}
+    if not (_same(region.get("theta", ()), theta) and _same(region.get("omega", ()), omega)):
+        out.reasons.append(f"{what}: {rel} covers theta {region.get('theta')}, |Omega| {region.get('omega')}, not the envelope's claim theta {theta}, "
+                           f"|Omega| {omega} (a value in envelope.json or the certificate's region was changed)")
+        return
+    report = check_certificate(data, conditions=conditions, max_splits=max_splits, max_failures=5)  # a few failed leaves say enough
+    out.leaves += report.leaves
+    out.boxes += report.boxes
+    if not report.ok:
+        detail = report.message + ("; " + str(report.failures[0]) if report.failures else "")
+        out.reasons.append(f"{what}: {rel} REJECTED: {detail}")
+
+
+def _claim_matches(claimed: Any, want: dict | None) -> bool:
+    if want is None:
+        return claimed is None
+    return isinstance(claimed, dict) and _same(claimed.get("theta", ()), want["theta"]) and _same(claimed.get("omega", ()), want["omega"])
+
+
+def _check_slice(name: str, record: dict, entry: Any, base: str, max_splits: int) -> SliceCheck:
+    """Re-check the certificates of one slice against the claims of its envelope record."""
+    start = time.perf_counter()
+    try:
+        out = SliceCheck(name, int(record.get("index")), (float(record.get("theta_lo")), float(record.get("theta_hi"))), False)
+    except (TypeError, ValueError):
+        return SliceCheck(name, -1, (math.nan, math.nan), False, reasons=[f"malformed slice record {record!r:.200}"])
+    try:
+        _check_claims(name, record, entry, Path(base), max_splits, out)
+    except Exception as err:  # noqa: BLE001 - a malformed envelope or index is a failed slice, not a crash
+        out.reasons.append(f"malformed envelope or certificate: {type(err).__name__}: {err}")
+    out.ok = not out.reasons
+    out.seconds = time.perf_counter() - start
+    return out
+
+
+def _check_claims(name: str, record: dict, entry: Any, base: Path, max_splits: int, out: SliceCheck) -> None:
+    conditions = _CHECK_CONDITIONS[name]
+    value, v_hi = record.get("value"), record.get("v_hi")
+    theta = list(out.theta)
+
+    def number(x: Any) -> bool:
+        return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x >= 0
+
+    if not isinstance(entry, dict):
+        out.reasons.append("no certificates in the index for this slice")
+        return
+    if not number(value) or (v_hi is not None and not number(v_hi)):
+        out.reasons.append(f"the slice's value {value!r} / v_hi {v_hi!r} is not a number >= 0")
+        return
+    claimed = entry.get("claims") if isinstance(entry.get("claims"), dict) else {}
+    files = entry.get("files") if isinstance(entry.get("files"), dict) else {}
+    want = {"theta": theta, "omega": [0.0, float(value)]} if value > 0 else None
+    if not _claim_matches(claimed.get("verified"), want):
+        out.reasons.append(f"the index claims {claimed.get('verified')} for this slice, envelope.json {want} (|Omega| <= V_n = {value!r})")
+    refuted = {"theta": theta, "omega": [0.0, float(v_hi)]} if v_hi is not None else None
+    if not _claim_matches(claimed.get("refuted"), refuted):
+        out.reasons.append(f"the index claims a counterexample in {claimed.get('refuted')}, envelope.json in {refuted} (v_hi = {v_hi!r})")
+    if value > 0:
+        for cond in VERIFIED_CONDITIONS:
+            _check_one(conditions, base, files.get(cond), "Verified", (cond,), theta, [0.0, float(value)], max_splits, out,
+                       f"{cond} >= 0 for |Omega| <= V_n = {value!r}")
+    if v_hi is not None:
+        _check_one(conditions, base, files.get("refutation"), "Refuted", VERIFIED_CONDITIONS, theta, [0.0, float(v_hi)],
+                   max_splits, out, f"counterexample with |Omega| <= v_hi = {v_hi!r}")
+
+
+def check_envelope(path: str | os.PathLike, *, jobs: int = 1, progress: bool = False, max_splits: int = 64) -> EnvelopeCheck:
+    """Re-check every claim of an envelope (``envelope.json`` or its directory) from the
+    certificates its index names, with arb only (:func:`gebc.certificate.check_certificate`),
+    in ``jobs`` local processes (one slice each). See the module docstring for what is checked."""
+    from tqdm.auto import tqdm
+
+    from .certificate import scenario_conditions, warm_rebuilds
+    from .parallel import run_tasks
+
+    start = time.perf_counter()
+    p = Path(path)
+    if p.is_dir():
+        p = p / "envelope.json"
+    report = EnvelopeCheck(str(p), False, jobs=jobs)
+    data = json.loads(p.read_text())
+    if not isinstance(data, dict) or data.get("format") != ENVELOPE_FORMAT:
+        report.problems.append(f"{p} is not a gebc envelope (format {data.get('format') if isinstance(data, dict) else None!r})")
+        return report
+    index = data.get("certificates")
+    if not isinstance(index, dict) or index.get("format") != INDEX_FORMAT:
+        report.problems.append(f"{p} has no certificate index (compute the envelope with gebc envelope --certificate)")
+        return report
+    scenario = data.get("scenario") or {}
+    controllers = data.get("controllers") or []
+    report.controllers = [str(c.get("name")) for c in controllers]
+    if not controllers:
+        report.problems.append("the envelope has no controllers")
+    recorded = [c.get("name") for c in scenario.get("controllers", []) if isinstance(c, dict)]
+    if recorded and sorted(map(str, recorded)) != sorted(report.controllers):
+        report.problems.append(f"the envelope's controllers {report.controllers} are not its scenario's {recorded}")
+    slices_setting = (data.get("settings") or {}).get("slices")
+    by_controller = index.get("controllers") or {}
+    tasks = []
+    _CHECK_CONDITIONS.clear()
+    for c in controllers:
+        name = str(c.get("name"))
+        try:
+            _CHECK_CONDITIONS[name] = conditions = scenario_conditions(scenario, name)
+            warm_rebuilds(conditions, VERIFIED_CONDITIONS)  # once here, inherited by the workers
+        except ValueError as err:
+            report.problems.append(f"{name}: cannot rebuild its conditions from envelope.json's scenario: {err}")
+            continue
+        slices = sorted(c.get("slices") or [], key=lambda s: s.get("index", 0))
+        if slices_setting is not None and len(slices) != slices_setting:
+            report.problems.append(f"{name}: {len(slices)} slices, the settings say {slices_setting}")
+        if [s.get("index") for s in slices] != list(range(1, len(slices) + 1)):
+            report.problems.append(f"{name}: slice indices {[s.get('index') for s in slices]} are not 1..{len(slices)}")
+        try:
+            edges_ok = bool(slices) and slices[0]["theta_lo"] == 0.0 and all(s["theta_lo"] <= s["theta_hi"] for s in slices) and all(
+                s["theta_hi"] == t["theta_lo"] for s, t in zip(slices, slices[1:]))
+        except (KeyError, TypeError):
+            edges_ok = False
+        if not edges_ok:
+            report.problems.append(f"{name}: the slices do not tile theta from 0 without gaps")
+        rows = {r.get("slice"): r for r in (by_controller.get(name) or {}).get("slices", []) if isinstance(r, dict)}
+        for s in slices:
+            tasks.append((name, s, rows.get(s.get("index")), str(p.parent), max_splits))
+    tasks.sort(key=lambda t: -float(t[1].get("seconds") or 0.0))  # long slices first
+    bar = tqdm(total=len(tasks), desc="checking", unit="slice", disable=not progress)
+    try:
+        for _, result in run_tasks(_check_slice, tasks, jobs=jobs):
+            report.slices.append(result)
+            bar.update(1)
+    finally:
+        bar.close()
+        _CHECK_CONDITIONS.clear()
+    report.slices.sort(key=lambda s: (report.controllers.index(s.controller) if s.controller in report.controllers else 0, s.index))
+    report.ok = bool(report.slices) and not report.problems and all(s.ok for s in report.slices)
+    report.wall_seconds = time.perf_counter() - start
+    return report
