@@ -21,12 +21,12 @@ import pytest
 from gebc.config import load_scenario, scenario_from_dict
 from gebc.envelope import compute_envelope
 from gebc.errors import InputError
-from gebc.sweep import (Parameter, SweepSettings, apply_parameter, check_parameters, design_points, evaluate_point, load_base,
-                        materialize_controllers, pareto_front, reference_coordinates, resolve_point, run_sweep)
+from gebc.sweep import (Parameter, SweepSettings, apply_parameter, check_parameters, design_points, evaluate_point, load_base, pareto_front,
+                        point_hash, reference_coordinates, resolve_point, run_sweep)
 
 ROOT = Path(__file__).resolve().parents[1]
 REORDERED = ROOT / "examples" / "paper-gains-reordered.toml"
-TINY = SweepSettings(slices=4, delta=0.05, step=False)
+TINY = SweepSettings(slices=3, delta=0.2, step=False)  # ~3 s a point
 
 
 def test_vary_grammar():
@@ -126,45 +126,50 @@ def test_a_grid_point_equal_to_K2_reproduces_its_envelope():
 
 
 def test_cache_resume_and_identical_tables(tmp_path):
-    params = [Parameter.parse("controllers.K2.kd.scale=0.9,1.1"), Parameter.parse("controllers.K2.kp.scale=1,1,1.2")]
+    params = [Parameter.parse("controllers.K2.kd.scale=0.9,1.1"), Parameter.parse("controllers.K2.kp.scale=1,1")]
     first = run_sweep(REORDERED, params, settings=TINY, out_dir=tmp_path, jobs=2, progress=False)
-    # 6 grid points, two repeats of each (kp.scale = 1 twice) and the reference at scale 1 is not on the grid
-    assert first.computed == 5 and len(first.rows) == 6 and len(list((tmp_path / "points").glob("*.json"))) == 5
+    # 4 grid points, each repeated (kp.scale = 1 twice), and the scenario as given (not on the grid): 3 decided
+    assert first.computed == 3 and len(first.rows) == 4 and len(list((tmp_path / "points").glob("*.json"))) == 3
     assert first.rows[0]["point"] == first.rows[1]["point"] and first.rows[0]["area"] == first.rows[1]["area"]
     table = pq.read_table(tmp_path / "sweep.parquet")
     again = run_sweep(REORDERED, params, settings=TINY, out_dir=tmp_path, jobs=1, progress=False)
-    assert again.computed == 0 and again.cached == 5 and pq.read_table(tmp_path / "sweep.parquet").equals(table)
+    assert again.computed == 0 and again.cached == 3 and pq.read_table(tmp_path / "sweep.parquet").equals(table)
     # a point lost from the cache is recomputed alone
     os.remove(next((tmp_path / "points").glob("*.json")))
     third = run_sweep(REORDERED, params, settings=TINY, out_dir=tmp_path, jobs=1, progress=False)
-    assert third.computed == 1
+    assert third.computed == 1 and third.cached == 2
     assert pq.read_table(tmp_path / "sweep.parquet").drop(["seconds"]).equals(table.drop(["seconds"]))
-    # other settings are other points
-    coarser = run_sweep(REORDERED, params, settings=replace(TINY, slices=3), out_dir=tmp_path, jobs=1, progress=False)
-    assert coarser.computed == 5
+    # other settings, another scenario or other controllers are other points
+    base, _ = load_base(REORDERED)
+    data, _ = resolve_point(base, {"controllers.K2.kd.scale": 0.9})
+    key = point_hash(data, ["K2"], TINY)
+    assert key != point_hash(data, ["K2"], replace(TINY, slices=4)) and key != point_hash(data, ["K1", "K2"], TINY)
+    assert key != point_hash(resolve_point(base, {"controllers.K2.kd.scale": 0.9000001})[0], ["K2"], TINY)
+    assert key == point_hash(copy.deepcopy(data), ["K2"], SweepSettings(slices=3, delta=0.2, step=False))
     csv = (tmp_path / "sweep.csv").read_text().splitlines()
-    assert csv[0].startswith('"point","controller","controllers.K2.kd.scale","controllers.K2.kp.scale","status"') and len(csv) == 7
+    assert csv[0].startswith('"point","controller","controllers.K2.kd.scale","controllers.K2.kp.scale","status"') and len(csv) == 5
 
 
 def test_sweep_survives_sigkill_and_resumes_to_the_same_table(tmp_path):
-    args = [sys.executable, "-m", "gebc.cli", "sweep", str(REORDERED), "--vary", "controllers.K2.kd.scale=0.8,0.9,1.1,1.2", "--slices", "4",
-            "--delta", "0.05", "--no-step", "--jobs", "1", "--no-plot", "--no-progress", "-o", str(tmp_path / "killed")]
+    args = [sys.executable, "-m", "gebc.cli", "sweep", str(REORDERED), "--vary", "controllers.K2.kd.scale=0.8,1.2", "--slices", "3",
+            "--delta", "0.2", "--no-step", "--jobs", "1", "--no-plot", "--no-progress", "-o", str(tmp_path / "killed")]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 240
     points = tmp_path / "killed" / "points"
-    while time.time() < deadline and (not points.is_dir() or len(list(points.glob("*.json"))) < 2):
+    while time.time() < deadline and (not points.is_dir() or len(list(points.glob("*.json"))) < 1):
         time.sleep(0.05)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
-    kept = len(list(points.glob("*.json")))
-    assert 2 <= kept < 5 and not (tmp_path / "killed" / "sweep.parquet").exists()
+    kept = {p.name: p.read_text() for p in points.glob("*.json")}
+    assert 1 <= len(kept) < 3 and not (tmp_path / "killed" / "sweep.parquet").exists()
     done = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
-    assert f"4 points and the scenario as given: {5 - kept} computed, {kept} from the cache, 0 failed" in done.stdout
+    assert f"2 points and the scenario as given: {3 - len(kept)} computed, {len(kept)} from the cache, 0 failed" in done.stdout
+    assert all((points / name).read_text() == text for name, text in kept.items())  # finished points are not recomputed
     fresh = subprocess.run(args[:-1] + [str(tmp_path / "fresh")], capture_output=True, text=True, timeout=600)
     assert fresh.returncode == 0, fresh.stderr
     a, b = (pq.read_table(tmp_path / d / "sweep.parquet").drop(["seconds"]) for d in ("killed", "fresh"))
-    assert a.equals(b) and a.num_rows == 4
+    assert a.equals(b) and a.num_rows == 2
 
 
 def test_step_metrics_and_plots(tmp_path):
@@ -213,7 +218,7 @@ def test_cli_sweep_errors_name_the_key(tmp_path):
 
 def test_a_sobol_sweep_over_a_barrier_key_decides_every_controller():
     params = [Parameter.parse("barrier.lambda1=10:30")]
-    result = run_sweep(REORDERED, params, samples=2, seed=5, settings=replace(TINY, slices=3), jobs=2, progress=False, reference=False)
+    result = run_sweep(REORDERED, params, samples=2, seed=5, settings=TINY, jobs=2, progress=False, reference=False)
     values = sorted({r["barrier.lambda1"] for r in result.rows})
     assert len(values) == 2 and all(10 <= v <= 30 for v in values)
     assert sorted(r["controller"] for r in result.rows) == ["K1", "K1", "K2", "K2"]  # a barrier key touches every controller

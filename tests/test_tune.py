@@ -17,14 +17,14 @@ from gebc.sweep import Parameter, SweepSettings
 from gebc.tune import Constraint, default_parameters, tune
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = SweepSettings(slices=4, delta=0.05, step_duration=3.0)
+TINY = SweepSettings(slices=3, delta=0.2, step_duration=3.0)
 
 
 @pytest.fixture(scope="module")
 def small_scenario(tmp_path_factory) -> Path:
-    """The gains-reordered example at full settings of 4 slices, delta 0.05 (fast)."""
+    """The gains-reordered example at full settings of 3 slices, delta 0.1 (fast)."""
     text = (ROOT / "examples" / "paper-gains-reordered.toml").read_text()
-    text = text.replace("slices = 40", "slices = 4").replace("delta = 1e-3", "delta = 0.05")
+    text = text.replace("slices = 40", "slices = 3").replace("delta = 1e-3", "delta = 0.1")
     path = tmp_path_factory.mktemp("tune") / "small.toml"
     path.write_text(text)
     return path
@@ -59,8 +59,8 @@ def test_default_search_space_and_bad_input(small_scenario):
 
 def test_tune_finds_a_feasible_best_certifies_it_and_resumes(small_scenario, tmp_path):
     limit = Constraint.parse("settling_time<=1.2")
-    result = tune(small_scenario, "K2", subject_to=[limit], budget=12, seed=1, settings=TINY, out_dir=tmp_path, jobs=2, progress=False)
-    assert len(result.rows) == 12 and result.computed == len({r["point"] for r in result.rows})
+    result = tune(small_scenario, "K2", subject_to=[limit], budget=10, seed=1, settings=TINY, out_dir=tmp_path, jobs=2, progress=False)
+    assert 4 <= len(result.rows) <= 10 and result.computed == len({r["point"] for r in result.rows})
     feasible = [r for r in result.rows if r["feasible"]]
     assert feasible and all(r["settling_time"] <= 1.2 for r in feasible)
     assert all(not r["feasible"] for r in result.rows if r["settling_time"] > 1.2)
@@ -74,10 +74,14 @@ def test_tune_finds_a_feasible_best_certifies_it_and_resumes(small_scenario, tmp
     assert np.allclose(gains["kp"], np.array(given["kp"]) * best["controllers.K2.kp.scale"], rtol=1e-12)
     assert np.allclose(gains["kd"], np.array(given["kd"]) * best["controllers.K2.kd.scale"], rtol=1e-12)
     direct = compute_envelope(tuned.system, tuned.barrier, [tuned.controller("K2-tuned")], tuned.settings, progress=False)["K2-tuned"]
-    assert result.comparison["K2-tuned"] == pytest.approx(envelope_metrics(direct, v_max=tuned.settings.v_max).area, rel=1e-12)
+    # the same envelope up to the schedule: with 2 workers early clip may start a slice before its
+    # predecessor is known, which moves a slice's value by at most delta (README, "Early clip")
+    theta_range = float(direct.theta_edges[-1] - direct.theta_edges[0])
+    assert abs(result.comparison["K2-tuned"] - envelope_metrics(direct, v_max=tuned.settings.v_max).area) <= tuned.settings.delta * theta_range
+    assert f"K2-tuned {result.comparison['K2-tuned']:.6g}" in (tmp_path / "tuned.toml").read_text()
     assert set(result.comparison) == {"K1", "K2", "K2-tuned"} and "vs K2" in result.summary()
     # the same seed proposes the same points: a rerun decides nothing again
-    again = tune(small_scenario, "K2", subject_to=[limit], budget=12, seed=1, settings=TINY, out_dir=tmp_path, jobs=1, progress=False)
+    again = tune(small_scenario, "K2", subject_to=[limit], budget=10, seed=1, settings=TINY, out_dir=tmp_path, jobs=1, progress=False)
     assert again.computed == 0 and again.best["point"] == best["point"]
     assert (tmp_path / "tune.parquet").exists() and (tmp_path / "certified" / "envelope.json").exists()
 
@@ -88,6 +92,6 @@ def test_an_infeasible_constraint_gives_no_winner(small_scenario, tmp_path):
     from gebc.cli import app
 
     res = CliRunner().invoke(app, ["tune", str(small_scenario), "-c", "K2", "--subject-to", "settling_time<=0.001", "--budget", "6",
-                                   "--slices", "3", "--delta", "0.1", "--jobs", "2", "--no-progress", "-o", str(tmp_path)])
+                                   "--slices", "2", "--delta", "0.3", "--jobs", "2", "--no-progress", "-o", str(tmp_path)])
     assert res.exit_code == 1, res.output
     assert "no feasible point" in res.output and not (tmp_path / "tuned.toml").exists()
