@@ -35,7 +35,7 @@ EXAMPLES = os.path.join(os.path.dirname(__file__), "..", "examples")
 
 @pytest.fixture(scope="module")
 def small_runs():
-    settings = EnvelopeSettings(slices=3, delta=0.01, theta_max=0.45)
+    settings = EnvelopeSettings(slices=3, delta=0.03, theta_max=0.45)
     direct = compute_envelope(SYSTEM, BARRIER, [K1, K2A], settings, progress=False)
     paper = compute_envelope(SYSTEM, BARRIER, [K1, K2A], replace(settings, algorithm="paper"), progress=False)
     return settings, direct, paper
