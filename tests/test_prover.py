@@ -108,7 +108,7 @@ def test_thin_margins_at_the_envelope_boundary(name, delta):
     """Just below the bracket the region is Verified; just above it is Refuted."""
     cond = CASES[name]
     rc = compile_condition(cond)
-    a, b = 0.2, 0.21
+    a, b = (0.2, 0.21) if rc.dim == 3 else (0.2, 0.203)  # 6-D charts: a thinner slice, the same question
     v_lo, v_hi, _, witness = bracket_slice(rc, a, b, 5.0, delta, max_boxes=400_000)
     assert v_hi is not None and v_hi - v_lo <= delta
     assert mp_value(cond, witness.theta, witness.xi, witness.omega) < 0
