@@ -1,4 +1,4 @@
-"""Command line: ``gebc envelope | verify | simulate | plot`` (run ``gebc --help``)."""
+"""Command line: ``gebc envelope | verify | check-certificate | simulate | invariant | sweep | tune | plot`` (run ``gebc --help``)."""
 
 from __future__ import annotations
 
