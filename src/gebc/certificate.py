@@ -937,18 +937,7 @@ def _check(data: dict, max_splits: int, max_failures: int, conditions: Any = Non
         test = _generic_test(point)
         tests = [test] * len(lo)
 
-    for i, (l, h) in enumerate(zip(lo, hi)):
-        reason, evaluated = _check_leaf(tests[i], [float(v) for v in l], [float(v) for v in h], max_splits)
-        report.boxes += evaluated
-        report.leaves_split += evaluated > 1
-        if reason is not None:
-            report.failures.append(Failure(i, list(l), list(h), reason))
-            if len(report.failures) >= max_failures:
-                report.message = f"stopped after {len(report.failures)} failed leaves"
-                return report
-    report.ok = not report.failures
-    report.message = ("every leaf confirmed" if report.ok else f"{len(report.failures)} of {len(lo)} leaves could not be confirmed")
-    return report
+    return _check_leaves(tests, lo, hi, report, max_splits, max_failures)
 
 
 def _square(x):
@@ -1035,8 +1024,14 @@ def _check_affine(data: dict, expression: sp.Expr, w: Sequence[sp.Symbol], regio
         return [c - top * r]
 
     test = _make_test(evaluate, ["c0 - Vb sqrt(g2)"], [False], lambda l, h: [ball(l[0], h[0])])
+    return _check_leaves([test] * len(lo), lo, hi, report, max_splits, max_failures)
+
+
+def _check_leaves(tests: Sequence[Any], lo: Sequence, hi: Sequence, report: CheckReport, max_splits: int, max_failures: int) -> CheckReport:
+    """Confirm every leaf (``tests[i]`` on leaf i, splitting up to ``max_splits``); stop after
+    ``max_failures`` failed leaves."""
     for i, (l, h) in enumerate(zip(lo, hi)):
-        reason, evaluated = _check_leaf(test, [float(v) for v in l], [float(v) for v in h], max_splits)
+        reason, evaluated = _check_leaf(tests[i], [float(v) for v in l], [float(v) for v in h], max_splits)
         report.boxes += evaluated
         report.leaves_split += evaluated > 1
         if reason is not None:

@@ -1289,7 +1289,7 @@ def plot_invariant(sets: Sequence[InvariantSet], *, path: str | os.PathLike | No
         matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .plot import COLORS, LINESTYLES
+    from .plot import COLORS, LINESTYLES, save_axes
 
     own = ax is None
     if own:
@@ -1320,12 +1320,5 @@ def plot_invariant(sets: Sequence[InvariantSet], *, path: str | os.PathLike | No
     ax.text(0.01, 0.02, "hatched: end cap, only rates with xi.Omega <= m (theta_S - theta) belong to S", transform=ax.transAxes, fontsize=7)
     if own:
         fig.tight_layout()
-    if path is not None:
-        p = Path(path)
-        stem = p.with_suffix("") if p.suffix in (".png", ".svg") else p
-        stem.parent.mkdir(parents=True, exist_ok=True)
-        ax.figure.savefig(stem.with_suffix(".png"), dpi=150)
-        ax.figure.savefig(stem.with_suffix(".svg"))
-        if own:
-            plt.close(ax.figure)
+    save_axes(ax, path, own)
     return ax

@@ -53,15 +53,24 @@ def plot_envelopes(result: Any, *, path: str | os.PathLike | None = None, ax: An
     ax.legend(loc="upper right", fontsize=8)
     if own:
         fig.tight_layout()
-    if path is not None:
-        p = Path(path)
-        stem = p.with_suffix("") if p.suffix in (".png", ".svg") else p
-        stem.parent.mkdir(parents=True, exist_ok=True)
-        ax.figure.savefig(stem.with_suffix(".png"), dpi=150)
-        ax.figure.savefig(stem.with_suffix(".svg"))
-        if own:
-            plt.close(ax.figure)
+    save_axes(ax, path, own)
     return ax
+
+
+def save_axes(ax: Any, path: str | os.PathLike | None, own: bool) -> None:
+    """Save ``ax``'s figure as ``path``.png and .svg (``path`` with or without the suffix; nothing
+    when None); close it when this call made it (``own``)."""
+    if path is None:
+        return
+    import matplotlib.pyplot as plt
+
+    p = Path(path)
+    stem = p.with_suffix("") if p.suffix in (".png", ".svg") else p
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    ax.figure.savefig(stem.with_suffix(".png"), dpi=150)
+    ax.figure.savefig(stem.with_suffix(".svg"))
+    if own:
+        plt.close(ax.figure)
 
 
 def _savefig(fig: Any, stem: Path) -> list[Path]:
