@@ -135,9 +135,16 @@ def envelope(
                                      "clip_early": False if full_brackets else None}.items() if v is not None}
         settings = replace(sc.settings, **changes) if changes else sc.settings
         on = _check_envelope_options(jobs, scheduler, settings, cluster)
+        if invariant or certificate:
+            sc.require_paper_barrier("--invariant" if invariant else "--certificate")
+        # several barriers: one envelope each, restricted to where the others hold, in OUT/NAME/
+        targets = [(sc.barrier, (), out_dir)] if len(sc.barriers) == 1 else [(b, [o for o in sc.barriers if o is not b], out_dir / b.label) for b in sc.barriers]
         with _workers_stop_on_interrupt():
-            result = compute_envelope(sc.system, sc.barrier, sc.controllers, settings, out_dir=out_dir, jobs=jobs, scheduler=on,
-                                      progress=progress, scenario={"name": sc.name, "path": str(scenario), **sc.source})
+            results = []
+            for barrier, others, where in targets:
+                results.append((where, compute_envelope(sc.system, barrier, sc.controllers, settings, out_dir=where, jobs=jobs, scheduler=on,
+                                                        progress=progress, scenario={"name": sc.name, "path": str(scenario), **sc.source}, others=others)))
+            result = results[0][1]
             if invariant:
                 from .invariance import add_invariant_sets
 
@@ -155,17 +162,22 @@ def envelope(
         _fail(err)
         return
     except KeyboardInterrupt:
-        kept = len(list((out_dir / "slices").glob("*.json"))) if (out_dir / "slices").is_dir() else 0
-        typer.secho(f"\ninterrupted: {kept} finished slices kept in {out_dir / 'slices'}; run the same command again to resume",
+        kept = sum(len(list(p.glob("*.json"))) for p in out_dir.glob("**/slices") if p.is_dir())
+        typer.secho(f"\ninterrupted: {kept} finished slices kept in {out_dir}; run the same command again to resume",
                     fg=typer.colors.YELLOW, err=True)
         raise typer.Exit(130) from None
-    typer.echo(result.summary())
+    for where, each in results:
+        if len(results) > 1:
+            typer.echo(f"\n== {each.barrier['name']} ==")
+        typer.echo(each.summary())
+        if plot:
+            each.plot(where / "envelope")
     if sc.note:
         typer.echo(f"\nnote: {sc.note}")
-    if plot:
-        result.plot(out_dir / "envelope")
-    typer.echo(f"\nwrote {out_dir / 'envelope.json'}, {out_dir / 'envelope.csv'}" + (f", {out_dir / 'envelope.png'}, {out_dir / 'envelope.svg'}" if plot else ""))
-    typer.echo(f"wall time {result.wall_seconds:.2f} s")
+    typer.echo("")
+    for where, _ in results:
+        typer.echo(f"wrote {where / 'envelope.json'}, {where / 'envelope.csv'}" + (f", {where / 'envelope.png'}, {where / 'envelope.svg'}" if plot else ""))
+    typer.echo(f"wall time {sum(each.wall_seconds for _, each in results):.2f} s")
     if certificate:
         index = result.certificates
         typer.echo(f"certificates: {index['files']} files, {index['leaves']} leaves, {index['bytes'] / 1e6:.1f} MB in {out_dir / index['directory']} "
@@ -200,6 +212,7 @@ def verify(
     try:
         _require_backend(backend)
         sc = load_scenario(scenario)
+        sc.require_paper_barrier("gebc verify")
         region = Region(theta[0], theta[1], omega[0], omega[1])
         ctrls = [sc.controller(controller)] if controller else sc.controllers
         codes = []
@@ -252,6 +265,7 @@ def simulate(
 
     try:
         sc = load_scenario(scenario)
+        sc.require_paper_barrier("gebc simulate")
         changes = {k: v for k, v in {"monte_carlo": monte_carlo, "disturbance": disturbance, "duration": duration, "dt": dt, "seed": seed, "band": band}.items()
                    if v is not None}
         settings = replace(sc.simulation, **changes) if changes else sc.simulation
@@ -324,6 +338,7 @@ def export_smt_command(
 
     try:
         sc = load_scenario(scenario)
+        sc.require_paper_barrier("gebc export-smt")
         if dialect not in ("dreal", "smtlib"):
             raise InputError("dialect", f"unknown dialect {dialect!r}", "use dreal or smtlib")
         c = sc.controller(controller) if controller else sc.controllers[0]
@@ -409,6 +424,7 @@ def invariant_command(
 
     try:
         sc = load_scenario(scenario)
+        sc.require_paper_barrier("gebc invariant")
         env_path = envelope or (Path(sc.filter.envelope) if sc.filter.envelope else Path("out") / scenario.stem / "envelope.json")
         if not env_path.exists():
             raise InputError("envelope", f"file {env_path} not found", f"compute it first: gebc envelope {scenario}")

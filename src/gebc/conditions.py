@@ -9,12 +9,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import sympy as sp
 
 from .controllers import Controller
 from .model import AttitudeSystem, Barrier
+
+if TYPE_CHECKING:
+    from .barriers import GeometricBarrier
 
 ConditionName = Literal["B", "Bdot", "Bddot", "y1", "y2"]
 CONDITION_NAMES: tuple[str, ...] = ("B", "Bdot", "Bddot", "y1", "y2")
@@ -30,10 +33,14 @@ COMMAND = sp.Matrix(sp.symbols("u1:4", real=True))
 DISTURBANCE = sp.Matrix(sp.symbols("d1:4", real=True))
 
 
+def hat(v: sp.Matrix) -> sp.Matrix:
+    """``hat(v) w = v x w``."""
+    return sp.Matrix([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+
+
 def rodrigues(c: sp.Expr, s: sp.Expr, xi: sp.Matrix) -> sp.Matrix:
     """``R = c I + s hat(xi) + (1 - c) xi xi^T`` (unit xi)."""
-    hat = sp.Matrix([[0, -xi[2], xi[1]], [xi[2], 0, -xi[0]], [-xi[1], xi[0], 0]])
-    return c * sp.eye(3) + s * hat + (1 - c) * xi * xi.T
+    return c * sp.eye(3) + s * hat(xi) + (1 - c) * xi * xi.T
 
 
 @dataclass(frozen=True)
@@ -47,7 +54,7 @@ class Conditions:
 
     system: AttitudeSystem
     controller: Controller
-    barrier: Barrier
+    barrier: "Barrier | GeometricBarrier"  # the paper's cone (theta chart) or any family of gebc.barriers
 
     def angular_acceleration(self, R: sp.Matrix, Omega: sp.Matrix, command: sp.Matrix | None = None,
                              output: str | None = None) -> sp.Matrix:
@@ -72,7 +79,14 @@ class Conditions:
         |Omega|^2 and xi.Omega simple pass those forms instead of the expanded products.
         ``command`` (with ``output``) frees the controller's command; ``disturbance`` puts an
         explicit ``d = J^-1 Delta`` where the worst case over the uncertainty set stands.
+
+        For a barrier family of :mod:`gebc.barriers` (any ``B(R)``) the same quantities come
+        from :meth:`barrier_calculus` at ``R = rodrigues(theta, xi)``; the paper's barrier keeps
+        its closed form below (the two agree: a test writes it as a custom ``B(R)``).
         """
+        if not isinstance(self.barrier, Barrier):
+            R = rodrigues(sp.cos(theta), sp.sin(theta), xi)
+            return self.at_rotation(R, Omega, command=command, output=output, disturbance=disturbance)
         c, s = sp.cos(theta), sp.sin(theta)
         D = self.barrier.exact_D
         l1, l2 = sp.Rational(self.barrier.lambda1), sp.Rational(self.barrier.lambda2)
@@ -94,6 +108,46 @@ class Conditions:
         )
         y1 = Bdot + self.barrier.exact_mu1 * B
         y2 = Bddot + l2 * Bdot + l1 * B
+        return {"B": B, "Bdot": Bdot, "Bddot": Bddot, "y1": y1, "y2": y2}
+
+    @cached_property
+    def barrier_calculus(self) -> tuple[sp.Expr, sp.Matrix, sp.Expr]:
+        """``(B, g, K)`` of a barrier family over :data:`gebc.barriers.R_SYMBOLS` and
+        :data:`OMEGA`: ``B' = g(R) . Omega`` and ``B'' = K(R, Omega) + g(R) . Omega'``, from
+        ``R' = R hat(Omega)`` by the chain rule over the nine entries of R (MATH.md):
+        ``K = sum_ij d(g . Omega)/dR_ij (R hat(Omega))_ij``, quadratic in Omega."""
+        from .barriers import R_SYMBOLS
+
+        B = sp.sympify(self.barrier.expression(R_SYMBOLS))
+        Rdot = R_SYMBOLS * hat(OMEGA)
+        entries = [(i, j) for i in range(3) for j in range(3)]
+        Bdot = sp.expand(sum((sp.diff(B, R_SYMBOLS[i, j]) * Rdot[i, j] for i, j in entries), sp.Integer(0)))
+        g = sp.Matrix([sp.diff(Bdot, w) for w in OMEGA])
+        if any(sp.diff(gi, w) != 0 for gi in g for w in OMEGA):
+            raise ValueError("B' is not linear in Omega")  # pragma: no cover - the chain rule rules it out
+        K = sp.expand(sum((sp.diff(Bdot, R_SYMBOLS[i, j]) * Rdot[i, j] for i, j in entries), sp.Integer(0)))
+        return B, g, K
+
+    def at_rotation(self, R: sp.Matrix, Omega: sp.Matrix, *, command: sp.Matrix | None = None, output: str | None = None,
+                    disturbance: sp.Matrix | None = None) -> dict[str, sp.Expr]:
+        """B, Bdot, Bddot, y1, y2 at an attitude given as a matrix expression ``R`` (any chart),
+        from :attr:`barrier_calculus`; arguments as in :meth:`expressions`."""
+        from .barriers import R_SYMBOLS
+
+        B_R, g_R, K_R = self.barrier_calculus
+        at_R = {R_SYMBOLS[i, j]: R[i, j] for i in range(3) for j in range(3)}
+        at_state = {**at_R, **{w: Omega[k] for k, w in enumerate(OMEGA)}}
+        B = B_R.subs(at_R, simultaneous=True)
+        g = g_R.subs(at_R, simultaneous=True)
+        Omegadot = self.angular_acceleration(R, Omega, command, output)
+        if disturbance is None:
+            disturbance_term = self.system.uncertainty.min_dot(g)
+        else:
+            disturbance_term = (g.T * disturbance)[0]
+        Bdot = (g.T * Omega)[0]
+        Bddot = K_R.subs(at_state, simultaneous=True) + (g.T * Omegadot)[0] + disturbance_term
+        y1 = Bdot + self.barrier.exact_mu1 * B
+        y2 = Bddot + sp.Rational(self.barrier.lambda2) * Bdot + sp.Rational(self.barrier.lambda1) * B
         return {"B": B, "Bdot": Bdot, "Bddot": Bddot, "y1": y1, "y2": y2}
 
     @cached_property
@@ -150,6 +204,8 @@ class Conditions:
         (its worst case) is the largest theta''. The result is
         ``(1 + cos theta) / (2 sin theta) perp_sq + xi . Omegadot (+ the disturbance's push)``.
         """
+        if not isinstance(self.barrier, Barrier):
+            raise ValueError("theta'' is the paper barrier's radial acceleration; other barriers have no theta")
         c, s = sp.cos(theta), sp.sin(theta)
         w_sq, q = sp.Symbol("_omega_sq", real=True), sp.Symbol("_xi_dot_omega", real=True)
         bddot = self.expressions(theta, xi, Omega, w_sq, q, disturbance=disturbance)["Bddot"]

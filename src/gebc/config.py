@@ -24,7 +24,7 @@ class ConfigError(InputError):
     """A scenario file is invalid; the message starts with the file and the key."""
 
 
-_TOP = {"name", "description", "note", "system", "barrier", "controllers", "algorithm", "simulation", "filter", "quadrotor"}
+_TOP = {"name", "description", "note", "system", "barrier", "barriers", "controllers", "algorithm", "simulation", "filter", "quadrotor"}
 _SYSTEM = {"J", "uncertainty"}
 _UNCERTAINTY = {"kind", "bounds", "radius", "vector"}
 _BARRIER = {"D", "lambda1", "lambda2", "cap_mu1"}
@@ -53,6 +53,20 @@ class Scenario:
     filter: FilterSettings = field(default_factory=FilterSettings)
     quadrotor: Any = None          # gebc.quadrotor.QuadrotorSetup of a [quadrotor] table
     note: str | None = None        # printed by gebc envelope after its table (``note = "..."``)
+    barriers: list = field(default_factory=list)  # every barrier of [[barriers]] (the safe set is their intersection); [barrier] alone: [barrier]
+
+    def __post_init__(self) -> None:
+        if not self.barriers:
+            self.barriers = [self.barrier]
+
+    def require_paper_barrier(self, what: str) -> None:
+        """Refuse, naming the key, a command that supports only the paper's barrier ([barrier])."""
+        from .model import Barrier
+
+        if len(self.barriers) != 1 or not isinstance(self.barrier, Barrier):
+            kinds = [getattr(b, "kind", "attitude_cone") for b in self.barriers]
+            raise InputError("barriers", f"{what} supports the paper's barrier ([barrier], the cone about the identity) only; this scenario has {kinds}",
+                             "gebc envelope computes envelopes of every barrier family; for this command use a scenario with a [barrier] table")
 
     def controller(self, name: str) -> Controller:
         for c in self.controllers:
@@ -242,13 +256,12 @@ def _filter(data: dict | None, path: str | None) -> FilterSettings:
 
 def scenario_from_dict(data: dict, path: str | None = None) -> Scenario:
     """Validate a parsed scenario (the TOML's tables as dicts)."""
-    t = _table(data, "scenario", _TOP, {"system", "barrier", "controllers"})
+    t = _table(data, "scenario", _TOP, {"system", "controllers"})
     sysd = _table(t["system"], "system", _SYSTEM, {"J"})
     J = _numbers(sysd["J"], "system.J")
     system = AttitudeSystem(J, _uncertainty(sysd.get("uncertainty")))
-    b = _table(t["barrier"], "barrier", _BARRIER, {"D", "lambda1", "lambda2"})
-    barrier = Barrier(_number(b["D"], "barrier.D"), _number(b["lambda1"], "barrier.lambda1"), _number(b["lambda2"], "barrier.lambda2"),
-                      _string(b.get("cap_mu1", "larger"), "barrier.cap_mu1", ("larger", "smaller", "paper")))
+    barriers = _barriers(t)
+    barrier = barriers[0]
     ctrls = t["controllers"]
     if not isinstance(ctrls, list) or not ctrls:
         raise InputError("controllers", "expected at least one [[controllers]] table")
@@ -273,4 +286,26 @@ def scenario_from_dict(data: dict, path: str | None = None) -> Scenario:
     if quad is not None and filt.torque_max is None:  # the attitude filter flies the same actuators
         filt = replace(filt, torque_max=tuple(float(x) for x in quad.params.torque_max))
     return Scenario(name, system, barrier, controllers, _settings(t.get("algorithm")), data, path,
-                    _simulation(t.get("simulation")), filt, quad, note)
+                    _simulation(t.get("simulation")), filt, quad, note, barriers)
+
+
+def _barriers(t: dict) -> list:
+    """[barrier] (the paper's cone) or [[barriers]] (families of gebc.barriers; several: the
+    safe set is their intersection)."""
+    from .barriers import AttitudeCone, barrier_from_dict, intersection_names
+
+    if ("barrier" in t) == ("barriers" in t):
+        raise InputError("barrier", "give exactly one of [barrier] (the paper's cone) or [[barriers]] (any family, several for an intersection)")
+    if "barrier" in t:
+        b = _table(t["barrier"], "barrier", _BARRIER, {"D", "lambda1", "lambda2"})
+        return [Barrier(_number(b["D"], "barrier.D"), _number(b["lambda1"], "barrier.lambda1"), _number(b["lambda2"], "barrier.lambda2"),
+                        _string(b.get("cap_mu1", "larger"), "barrier.cap_mu1", ("larger", "smaller", "paper")))]
+    items = t["barriers"]
+    if not isinstance(items, list) or not items:
+        raise InputError("barriers", "expected at least one [[barriers]] table")
+    barriers = [barrier_from_dict(b, i) for i, b in enumerate(items)]
+    if len(barriers) > 1:  # the theta-sliced paper cone cannot be restricted to the others: use the family
+        barriers = [AttitudeCone(b.D, b.lambda1, b.lambda2, b.cap_mu1, name=items[i].get("name", "attitude_cone")) if isinstance(b, Barrier) else b
+                    for i, b in enumerate(barriers)]
+        intersection_names(barriers)
+    return barriers

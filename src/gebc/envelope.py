@@ -144,7 +144,7 @@ def barrier_holds(barrier: Barrier, theta_hi: float) -> bool:
 
 
 def bracket_slice(cond: CompiledCondition, theta_lo: float, theta_hi: float, v_top: float, delta: float, *, max_boxes: int = 2_000_000, box_width: float = 1e-7, batch_size: int = 4096,
-                  exact: bool = False) -> tuple[float, float | None, int, Witness | None]:
+                  exact: bool = False, boxes: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[float, float | None, int, Witness | None]:
     """Direct envelope of one slice: one branch and bound over boxes keyed by a rigorous lower
     bound of their first failing |Omega|, always refining the boxes with the smallest key.
 
@@ -157,8 +157,11 @@ def bracket_slice(cond: CompiledCondition, theta_lo: float, theta_hi: float, v_t
     delta of it: until a counterexample below v_top turns up it stops only when every box is
     proven up to v_top (then v_lo = v_top) or the budget runs out; after one, it brackets as
     usual below v_top.
+
+    ``boxes``: the slice's initial covering, when it is not ``theta_lo <= theta <= theta_hi``
+    (slices by barrier level, :mod:`gebc.levels`).
     """
-    lo, hi = cond.initial_boxes(Region(theta_lo, theta_hi, 0.0, v_top))
+    lo, hi = cond.initial_boxes(Region(theta_lo, theta_hi, 0.0, v_top)) if boxes is None else boxes
     key = np.zeros(len(lo))
     splittable = np.ones(cond.dim, bool)
     v_hi, witness, boxes = math.inf, None, 0
@@ -208,19 +211,30 @@ def decide_slice(conditions: Conditions, rc: CompiledCondition, settings: Envelo
     before, the smallest proven v_lo among finished predecessors. Below the slice's own cap and
     v_max it is the slice's target: proven, limit ``clip`` (v_lo = P); refuted, the slice is
     bracketed below P (Algorithm 1: bisected from P) instead of below its cap.
+
+    The paper's barrier is sliced by theta; a barrier family of :mod:`gebc.barriers` by its level
+    (:func:`gebc.levels.slice_setup` gives the slice's covering, cap and coordinates).
     """
-    edges = settings.slice_edges(conditions.barrier)
-    a, b = float(edges[index - 1]), float(edges[index])
     start = time.perf_counter()
-    cap_lo, _ = cap_bounds(conditions.barrier, b)
-    if not barrier_holds(conditions.barrier, b):
-        return SliceResult(index, a, b, 0.0, 0.0, cap_lo, "barrier", 0, time.perf_counter() - start)
+    boxes0, extra = None, {}
+    if isinstance(conditions.barrier, Barrier):
+        edges = settings.slice_edges(conditions.barrier)
+        a, b = float(edges[index - 1]), float(edges[index])
+        cap_lo, _ = cap_bounds(conditions.barrier, b)
+        holds = barrier_holds(conditions.barrier, b)
+    else:
+        from .levels import slice_setup
+
+        setup = slice_setup(conditions, rc, settings, index)
+        a, b, cap_lo, holds, rc, boxes0, extra = (setup[k] for k in ("coordinate_lo", "coordinate_hi", "cap", "holds", "compiled", "boxes", "extra"))
+    if not holds:
+        return SliceResult(index, a, b, 0.0, 0.0, cap_lo, "barrier", 0, time.perf_counter() - start, **extra)
     v_top = min(settings.v_max, cap_lo)
     target = clip_value if clip_value is not None and clip_value < v_top else None
     top = v_top if target is None else target
     if settings.algorithm == "direct":
         v_lo, v_hi, boxes, witness = bracket_slice(rc, a, b, top, settings.delta, max_boxes=settings.max_boxes, box_width=settings.box_width,
-                                                   exact=target is not None)
+                                                   exact=target is not None, boxes=boxes0)
         queries, inconclusive = 1, 0
     else:
         v_lo, v_hi, boxes, witness, queries, inconclusive = bisect_slice(conditions, rc, a, b, top, settings)
@@ -235,7 +249,7 @@ def decide_slice(conditions: Conditions, rc: CompiledCondition, settings: Envelo
     else:
         limit = "y2" if v_hi is not None and v_hi - v_lo <= settings.delta * (1 + 1e-9) else "budget"
     return SliceResult(index, a, b, float(v_lo), v_hi, cap_lo, limit, boxes, time.perf_counter() - start, queries, inconclusive,
-                       witness.as_dict() if witness is not None else None, target=target)
+                       witness.as_dict() if witness is not None else None, target=target, **extra)
 
 
 def check_region(conditions: Conditions, rc: CompiledCondition, region: Region, settings: EnvelopeSettings):
@@ -321,9 +335,14 @@ class EnvelopeJob:
 
     conditions: Conditions
     settings: EnvelopeSettings
+    others: tuple = ()  # further barriers: this one's slices are restricted to where they hold
 
     def __post_init__(self) -> None:
         self.compiled = compile_condition(self.conditions, "y2")
+        if not isinstance(self.conditions.barrier, Barrier):
+            from .levels import filtered
+
+            self.compiled = filtered(self.conditions, self.compiled, self.others)
 
     def __getstate__(self) -> dict:
         return {k: v for k, v in self.__dict__.items() if k != "_packed"}
@@ -425,6 +444,7 @@ def compute_envelope(
     scheduler: str | None = None,
     progress: bool = True,
     scenario: dict | None = None,
+    others: Sequence[object] = (),
 ) -> EnvelopeResult:
     """Safe flight envelopes of ``controllers``, one slice at a time, in parallel if ``jobs > 1``
     (local processes) or on a Dask cluster: ``scheduler`` is a scheduler address or
@@ -434,6 +454,10 @@ def compute_envelope(
     started again with the same ``out_dir`` (and the same scenario and settings) resumes from
     the finished slices, whichever backend wrote them; ``envelope.json`` and ``envelope.csv`` are
     written at the end.
+
+    ``barrier``: the paper's (sliced by theta) or any family of :mod:`gebc.barriers` (sliced by
+    level, direct algorithm only); ``others``: further barriers of an intersection, every slice
+    of this one is then restricted to where they hold.
     """
     from tqdm.auto import tqdm
 
@@ -443,9 +467,18 @@ def compute_envelope(
     if scheduler is not None:
         check_scheduler(scheduler)
     scenario = scenario or {}
+    paper_barrier = isinstance(barrier, Barrier)
+    if not paper_barrier or others:
+        if others and paper_barrier:
+            raise InputError("barriers", "several barriers: give the paper's cone as an AttitudeCone", "gebc.barriers.AttitudeCone(D, lambda1, lambda2)")
+        if settings.algorithm != "direct":
+            raise InputError("algorithm.name", f"Algorithm 1 slices the paper's barrier by theta only, not a {barrier.kind} barrier", "use name = 'direct'")
+        if settings.theta_max is not None:
+            raise InputError("algorithm.theta_max", "applies to the paper's barrier only", "a barrier family is sliced by its level down to 0")
+    described = [barrier.D, barrier.lambda1, barrier.lambda2, barrier.cap_mu1] if paper_barrier else {"barrier": barrier.as_dict(), "others": [b.as_dict() for b in others]}
     fingerprint = json.dumps({"scenario": scenario, "settings": settings.as_dict(), "controllers": [(c.name, c.output, c.parameters) for c in controllers],
                               "system": [system.J, system.uncertainty.kind, system.uncertainty.values],
-                              "barrier": [barrier.D, barrier.lambda1, barrier.lambda2, barrier.cap_mu1]}, sort_keys=True, default=str)
+                              "barrier": described}, sort_keys=True, default=str)
     # slices of a directory written without early clip (or by a gebc before it) are full
     # brackets, valid under early clip too: such a directory is continued, the other way refused
     full_fingerprint = json.dumps(dict(json.loads(fingerprint), settings={**settings.as_dict(), "clip_early": False}), sort_keys=True, default=str)
@@ -467,7 +500,7 @@ def compute_envelope(
             done[(name, d["index"])] = SliceResult(**d)
     start = time.perf_counter()
     for c in controllers:
-        _JOBS[c.name] = EnvelopeJob(Conditions(system, c, barrier), settings)
+        _JOBS[c.name] = EnvelopeJob(Conditions(system, c, barrier), settings, tuple(others))
     queue = SliceQueue(names, settings.slices, done, settings.clip_early)
     if scheduler is None:
         next_task = queue.next
@@ -491,8 +524,11 @@ def compute_envelope(
         slices = [done[(c.name, n)] for n in range(1, settings.slices + 1)]
         apply_monotone_clip(slices, settings.v_max)
         envelopes.append(ControllerEnvelope(c.name, c.output, c.parameters, slices))
-    barrier_info = {"D": barrier.D, "lambda1": barrier.lambda1, "lambda2": barrier.lambda2, "cap_mu1": barrier.cap_mu1,
-                    "mu1": barrier.mu1, "mu2": barrier.mu2, "theta_safe": barrier.theta_safe}
+    if paper_barrier:
+        barrier_info = {"D": barrier.D, "lambda1": barrier.lambda1, "lambda2": barrier.lambda2, "cap_mu1": barrier.cap_mu1,
+                        "mu1": barrier.mu1, "mu2": barrier.mu2, "theta_safe": barrier.theta_safe}
+    else:
+        barrier_info = {**barrier.as_dict(), "others": [b.as_dict() for b in others]}
     result = EnvelopeResult(scenario, settings.as_dict(), barrier_info, envelopes, wall_seconds=time.perf_counter() - start)
     if out_dir is not None:
         result.save(out_dir)

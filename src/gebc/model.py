@@ -81,6 +81,17 @@ class Uncertainty:
     def vector(cls, d: Sequence[float]) -> "Uncertainty":
         return cls("vector", finite_vector(d, "uncertainty.vector"))
 
+    def min_dot(self, g: sp.Matrix) -> sp.Expr:
+        """min over the set of ``g . d`` in closed form (MATH.md, any barrier's robust term):
+        box ``-sum_i b_i |g_i|``, ball ``-r |g|``, vector ``g . d``, none 0."""
+        if self.kind == "none":
+            return sp.Integer(0)
+        if self.kind == "box":
+            return -sum((exact(b) * sp.Abs(g[i]) for i, b in enumerate(self.values)), sp.Integer(0))
+        if self.kind == "ball":
+            return -exact(self.values[0]) * sp.sqrt(sum((gi**2 for gi in g), sp.Integer(0)))
+        return sum((exact(d) * g[i] for i, d in enumerate(self.values)), sp.Integer(0))
+
     def worst_case(self, s: sp.Expr, xi: sp.Matrix) -> sp.Expr:
         """min over the set of ``-s xi.d`` (s = sin theta >= 0), in closed form (MATH.md)."""
         if self.kind == "none":
@@ -142,42 +153,28 @@ class AttitudeSystem:
 RootChoice = Literal["larger", "smaller", "paper"]
 
 
-@dataclass(frozen=True)
-class Barrier:
-    """``B = D - (1 - cos theta)`` with GEBC gains ``s^2 + lambda2 s + lambda1 = (s + mu1)(s + mu2)``.
+def check_gains(lambda1: object, lambda2: object, cap_mu1: object, key: str = "barrier") -> tuple[float, float]:
+    """Validated GEBC gains: ``s^2 + lambda2 s + lambda1`` with real, negative roots."""
+    l1 = finite_number(lambda1, f"{key}.lambda1", positive=True)
+    l2 = finite_number(lambda2, f"{key}.lambda2", positive=True)
+    if l2 * l2 < 4 * l1:
+        raise InputError(
+            f"{key}.lambda2",
+            f"s^2 + {l2} s + {l1} has complex roots (lambda2^2 = {l2 * l2} < 4 lambda1 = {4 * l1})",
+            f"choose lambda2 >= 2 sqrt(lambda1) = {2 * math.sqrt(l1):.6g}",
+        )
+    if cap_mu1 not in ("larger", "smaller", "paper"):
+        raise InputError(f"{key}.cap_mu1", f"unknown choice {cap_mu1!r}", "use 'larger', 'smaller' or 'paper'")
+    return l1, l2
 
-    ``cap_mu1`` chooses the ``mu1`` of the forward-invariance cap
-    ``|Omega| <= mu1 (D - 1 + cos theta) / sin theta``: ``"larger"`` root (default, least
-    conservative), ``"smaller"`` root, or ``"paper"`` (Algorithm 1 line 4 as printed, mu1 = 1).
-    """
 
-    D: float
+class GebcGains:
+    """The exponential-CBF gains of a barrier (``lambda1``, ``lambda2``, ``cap_mu1`` attributes):
+    the factorization ``(s + mu1)(s + mu2)`` and the ``mu1`` of ``y1`` and of the cap."""
+
     lambda1: float
     lambda2: float
-    cap_mu1: RootChoice = "larger"
-
-    def __post_init__(self) -> None:
-        D = finite_number(self.D, "barrier.D")
-        if not 0 < D < 2:
-            raise InputError("barrier.D", f"must lie in (0, 2), got {D}", "D = 1 - cos(theta_safe); D >= 2 would make the whole of SO(3) safe")
-        l1 = finite_number(self.lambda1, "barrier.lambda1", positive=True)
-        l2 = finite_number(self.lambda2, "barrier.lambda2", positive=True)
-        if l2 * l2 < 4 * l1:
-            raise InputError(
-                "barrier.lambda2",
-                f"s^2 + {l2} s + {l1} has complex roots (lambda2^2 = {l2 * l2} < 4 lambda1 = {4 * l1})",
-                f"choose lambda2 >= 2 sqrt(lambda1) = {2 * math.sqrt(l1):.6g}",
-            )
-        if self.cap_mu1 not in ("larger", "smaller", "paper"):
-            raise InputError("barrier.cap_mu1", f"unknown choice {self.cap_mu1!r}", "use 'larger', 'smaller' or 'paper'")
-        object.__setattr__(self, "D", D)
-        object.__setattr__(self, "lambda1", l1)
-        object.__setattr__(self, "lambda2", l2)
-
-    # exact symbolic parameters -------------------------------------------------------------
-    @property
-    def exact_D(self) -> sp.Rational:
-        return exact(self.D)
+    cap_mu1: RootChoice
 
     @property
     def exact_roots(self) -> tuple[sp.Expr, sp.Expr]:
@@ -203,6 +200,39 @@ class Barrier:
         """The other root (for ``paper`` the factorization is not used: mu2 = lambda2 - larger root)."""
         larger, smaller = self.exact_roots
         return float(smaller if self.cap_mu1 == "larger" else larger)
+
+
+@dataclass(frozen=True)
+class Barrier(GebcGains):
+    """``B = D - (1 - cos theta)`` with GEBC gains ``s^2 + lambda2 s + lambda1 = (s + mu1)(s + mu2)``.
+
+    ``cap_mu1`` chooses the ``mu1`` of the forward-invariance cap
+    ``|Omega| <= mu1 (D - 1 + cos theta) / sin theta``: ``"larger"`` root (default, least
+    conservative), ``"smaller"`` root, or ``"paper"`` (Algorithm 1 line 4 as printed, mu1 = 1).
+    """
+
+    D: float
+    lambda1: float
+    lambda2: float
+    cap_mu1: RootChoice = "larger"
+
+    def __post_init__(self) -> None:
+        D = finite_number(self.D, "barrier.D")
+        if not 0 < D < 2:
+            raise InputError("barrier.D", f"must lie in (0, 2), got {D}", "D = 1 - cos(theta_safe); D >= 2 would make the whole of SO(3) safe")
+        l1, l2 = check_gains(self.lambda1, self.lambda2, self.cap_mu1)
+        object.__setattr__(self, "D", D)
+        object.__setattr__(self, "lambda1", l1)
+        object.__setattr__(self, "lambda2", l2)
+
+    # exact symbolic parameters -------------------------------------------------------------
+    @property
+    def exact_D(self) -> sp.Rational:
+        return exact(self.D)
+
+    def expression(self, R: sp.Matrix) -> sp.Expr:
+        """B as a function of the rotation matrix: ``D - 1 + (tr R - 1) / 2`` (= D - 1 + cos theta)."""
+        return self.exact_D - 1 + (R.trace() - 1) / 2
 
     @property
     def theta_safe(self) -> float:

@@ -26,8 +26,10 @@ def plot_envelopes(result: Any, *, path: str | os.PathLike | None = None, ax: An
     if own:
         fig, ax = plt.subplots(figsize=(7, 4.5))
     curves = []
+    label, degrees = result.coordinate
+    scale = np.degrees if degrees else (lambda v: np.asarray(v, dtype=float))
     for k, env in enumerate(result.envelopes):
-        x = np.repeat(np.degrees(env.theta_edges), 2)[1:-1]
+        x = np.repeat(scale(env.theta_edges), 2)[1:-1]
         y = np.repeat(env.values, 2)
         ax.fill_between(x, 0, y, color=COLORS[k % len(COLORS)], alpha=0.18, linewidth=0)
         curves.append((x, y))
@@ -40,13 +42,19 @@ def plot_envelopes(result: Any, *, path: str | os.PathLike | None = None, ax: An
             ax.plot(inv["theta_deg"], inv["W"], color=COLORS[k % len(COLORS)], linewidth=1.0, label=f"{env.name}: invariant set S ({100 * inv['area_ratio']:.0f} % of the area)")
     b = result.barrier
     theta_hi = result.envelopes[0].theta_edges[-1]
-    t = np.linspace(theta_hi / 400, theta_hi, 400)
-    cap = b["mu1"] * (b["D"] - 1 + np.cos(t)) / np.sin(t)
     top = max(float(np.nanmax([e.values.max() for e in result.envelopes])), 1e-9)
-    ax.plot(np.degrees(t), cap, "r:", linewidth=1.8, label=f"forward-invariance cap (mu1 = {b['mu1']:g})")
+    if "kind" in b:  # a barrier family: its slices' rigorous caps mu1 b_n / max |g|
+        env = result.envelopes[0]
+        caps = np.array([s.cap for s in env.slices], dtype=float)
+        ax.plot(np.repeat(scale(env.theta_edges), 2)[1:-1], np.repeat(caps, 2), "r:", linewidth=1.8, label=f"forward-invariance cap (mu1 = {b['mu1']:g})")
+        ax.set_xlabel(f"{label} ({'deg' if degrees else 'level'})" + ("" if b["kind"] != "custom" else f", B = {b['expression']}"))
+    else:
+        t = np.linspace(theta_hi / 400, theta_hi, 400)
+        cap = b["mu1"] * (b["D"] - 1 + np.cos(t)) / np.sin(t)
+        ax.plot(np.degrees(t), cap, "r:", linewidth=1.8, label=f"forward-invariance cap (mu1 = {b['mu1']:g})")
+        ax.set_xlabel("attitude error theta (deg)")
     ax.set_ylim(0, top * 1.25)
-    ax.set_xlim(0, math.degrees(theta_hi))
-    ax.set_xlabel("attitude error theta (deg)")
+    ax.set_xlim(0, float(scale(theta_hi)))
     ax.set_ylabel("angular rate |Omega| (rad/s)")
     ax.set_title(title or f"Safe flight envelope: {result.scenario.get('name', '')}".strip(": "))
     ax.grid(True, alpha=0.3)

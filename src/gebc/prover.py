@@ -97,6 +97,56 @@ def _direction_pieces(polar_pieces: int = 4, azimuth_pieces: int = 8) -> list[tu
     return [(p[i], p[i + 1], a[j], a[j + 1]) for i in range(polar_pieces) for j in range(azimuth_pieces)]
 
 
+class Chart:
+    """How three box coordinates ``(c0, c1, c2)`` give an attitude ``R``; ``c0`` is the slicing
+    coordinate (its range comes from the region), ``pieces()`` cover the other two.
+
+    The default is the paper's: ``R = exp(theta hat(xi))``, ``xi`` at (polar, azimuth), whose
+    conditions keep the paper barrier's closed form. Charts of other barriers
+    (:mod:`gebc.levels`) make their level a function of ``c0`` alone, so a slice is a box.
+    """
+
+    name = "rodrigues"
+    coordinates: tuple[str, str, str] = ("theta", "polar", "azimuth")
+
+    def rotation(self, c0, c1, c2, sin, cos) -> list[list]:
+        """R at the coordinates, in any arithmetic (SymPy, numpy)."""
+        xi = unit_vector(c1, c2, sin, cos)
+        c, s = cos(c0), sin(c0)
+        hat = [[0, -xi[2], xi[1]], [xi[2], 0, -xi[0]], [-xi[1], xi[0], 0]]
+        return [[c * int(i == j) + s * hat[i][j] + (1 - c) * xi[i] * xi[j] for j in range(3)] for i in range(3)]
+
+    def pieces(self) -> list[tuple[float, float, float, float]]:
+        return _direction_pieces()
+
+    def symbolic(self, conditions: Conditions, Omega: sp.Matrix, omega_sq: sp.Expr) -> dict[str, sp.Expr]:
+        """The conditions over (c0, c1, c2) = (_T, _P, _A) and ``Omega``."""
+        xi = sp.Matrix(unit_vector(_P, _A, sp.sin, sp.cos))
+        return conditions.expressions(_T, xi, Omega, omega_sq)
+
+    def attitude(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(theta, xi) of the attitudes at chart points (..., >=3) (float; for reports)."""
+        return x[..., 0], np.stack(unit_vector(x[..., 1], x[..., 2], np.sin, np.cos), -1)
+
+
+class RotationChart(Chart):
+    """A chart given by its rotation only: conditions from ``Conditions.at_rotation``."""
+
+    def symbolic(self, conditions: Conditions, Omega: sp.Matrix, omega_sq: sp.Expr) -> dict[str, sp.Expr]:
+        R = sp.Matrix(self.rotation(_T, _P, _A, sp.sin, sp.cos))
+        return conditions.at_rotation(R, Omega)
+
+    def attitude(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        from . import so3
+
+        c0, c1, c2 = (np.asarray(x[..., k], dtype=float) for k in range(3))
+        R = np.array([[np.broadcast_to(np.asarray(e, dtype=float), c0.shape) for e in row] for row in self.rotation(c0, c1, c2, np.sin, np.cos)])
+        return so3.log(np.moveaxis(R, (0, 1), (-2, -1)))
+
+
+PAPER_CHART = Chart()
+
+
 @dataclass
 class BoxBounds:
     """What one batch evaluation tells about each box.
@@ -167,33 +217,32 @@ class GenericCondition(CompiledCondition):
     """Any condition, over 6-D boxes (theta, polar, azimuth, r, polar_w, azimuth_w)."""
 
     dim = 6
-    coordinates = ("theta", "polar", "azimuth", "r", "polar_w", "azimuth_w")
 
-    def __init__(self, conditions: Conditions, name: str, expression: sp.Expr | None = None):
+    def __init__(self, conditions: Conditions, name: str, expression: sp.Expr | None = None, chart: Chart = PAPER_CHART):
         """``conditions[name]`` over the chart, or (``expression``) any expression over the six
         chart variables :data:`GENERIC_VARIABLES` built by the caller from the same definition
-        (e.g. an invariance obligation, :mod:`gebc.invariance`); ``name`` then labels it."""
-        self.conditions, self.name = conditions, name
+        (e.g. an invariance obligation, :mod:`gebc.invariance`); ``name`` then labels it.
+        ``chart``: how the first three coordinates give the attitude (default the paper's)."""
+        self.conditions, self.name, self.chart = conditions, name, chart
+        self.coordinates = (*chart.coordinates, "r", "polar_w", "azimuth_w")
         if expression is None:
-            xi = sp.Matrix(unit_vector(_P, _A, sp.sin, sp.cos))
             w = sp.Matrix(unit_vector(_PW, _AW, sp.sin, sp.cos))
-            expression = conditions.expressions(_T, xi, _R * w, _R**2)[name]
+            expression = chart.symbolic(conditions, _R * w, _R**2)[name]
         elif not expression.free_symbols <= set(GENERIC_VARIABLES):
             raise ValueError(f"expression has symbols {sorted(map(str, expression.free_symbols - set(GENERIC_VARIABLES)))} outside the chart {GENERIC_VARIABLES}")
         self.expression = expression
         self.variables = (_T, _P, _A, _R, _PW, _AW)
         self.point_program = Program([self.expression], self.variables)
 
-    @staticmethod
-    def state(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def state(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         x = np.asarray(points, dtype=float)
-        xi = np.stack(unit_vector(x[..., 1], x[..., 2], np.sin, np.cos), -1)
+        theta, xi = self.chart.attitude(x)
         w = np.stack(unit_vector(x[..., 4], x[..., 5], np.sin, np.cos), -1)
-        return x[..., 0], xi, x[..., 3, None] * w
+        return theta, xi, x[..., 3, None] * w
 
     def initial_boxes(self, region: Region) -> tuple[np.ndarray, np.ndarray]:
-        dirs = _direction_pieces()
-        w_dirs = dirs if region.omega_hi > 0 else [(0.0, math.pi, -math.pi, math.pi)]
+        dirs = self.chart.pieces()
+        w_dirs = _direction_pieces() if region.omega_hi > 0 else [(0.0, math.pi, -math.pi, math.pi)]
         lo = [[region.theta_lo, d[0], d[2], region.omega_lo, e[0], e[2]] for d in dirs for e in w_dirs]
         hi = [[region.theta_hi, d[1], d[3], region.omega_hi, e[1], e[3]] for d in dirs for e in w_dirs]
         return np.array(lo), np.array(hi)
@@ -224,21 +273,20 @@ class QuadraticCondition(CompiledCondition):
     """
 
     dim = 3
-    coordinates = ("theta", "polar", "azimuth")
 
-    def __init__(self, conditions: Conditions, name: str, expression: sp.Expr, parts: tuple[list, list, sp.Expr]):
-        self.conditions, self.name, self.expression = conditions, name, expression
+    def __init__(self, conditions: Conditions, name: str, expression: sp.Expr, parts: tuple[list, list, sp.Expr], chart: Chart = PAPER_CHART):
+        self.conditions, self.name, self.expression, self.chart = conditions, name, expression, chart
+        self.coordinates = chart.coordinates
         M, g, c0 = parts
         self.variables = (_T, _P, _A)
         self.coefficient_program = Program([*M, *g, c0], self.variables)
         self.point_program = Program([expression], (_T, _P, _A, *_W))
 
     @classmethod
-    def try_compile(cls, conditions: Conditions, name: str) -> "QuadraticCondition | None":
+    def try_compile(cls, conditions: Conditions, name: str, chart: Chart = PAPER_CHART) -> "QuadraticCondition | None":
         """The quadratic form in Omega, or None when the condition is not quadratic in Omega."""
-        xi = sp.Matrix(unit_vector(_P, _A, sp.sin, sp.cos))
         W = sp.Matrix(_W)
-        expr = conditions.expressions(_T, xi, W, sum(w**2 for w in _W))[name]
+        expr = chart.symbolic(conditions, W, sum(w**2 for w in _W))[name]
         t = sp.Symbol("t")
         if sp.diff(expr.subs({w: t * w for w in _W}, simultaneous=True), t, 3) != 0:
             return None
@@ -246,15 +294,15 @@ class QuadraticCondition(CompiledCondition):
         grad = [sp.diff(expr, w) for w in _W]
         M = [sp.diff(grad[i], _W[j]).subs(zero) / 2 for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))]
         g = [gi.subs(zero) for gi in grad]
-        return cls(conditions, name, expr, (M, g, expr.subs(zero)))
+        return cls(conditions, name, expr, (M, g, expr.subs(zero)), chart)
 
-    @staticmethod
-    def state(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def state(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         x = np.asarray(points, dtype=float)
-        return x[..., 0], np.stack(unit_vector(x[..., 1], x[..., 2], np.sin, np.cos), -1), x[..., 3:6]
+        theta, xi = self.chart.attitude(x)
+        return theta, xi, x[..., 3:6]
 
     def initial_boxes(self, region: Region) -> tuple[np.ndarray, np.ndarray]:
-        dirs = _direction_pieces()
+        dirs = self.chart.pieces()
         lo = [[region.theta_lo, d[0], d[2]] for d in dirs]
         hi = [[region.theta_hi, d[1], d[3]] for d in dirs]
         return np.array(lo), np.array(hi)
@@ -416,12 +464,25 @@ class QuadraticCondition(CompiledCondition):
         return np.linalg.norm(probe[:, 3:6], axis=1)
 
 
-def compile_condition(conditions: Conditions, name: str = "y2") -> CompiledCondition:
-    """Compile ``conditions[name]`` for the prover: quadratic in Omega if possible, else generic."""
+def compile_condition(conditions: Conditions, name: str = "y2", chart: Chart | None = None) -> CompiledCondition:
+    """Compile ``conditions[name]`` for the prover: quadratic in Omega if possible, else generic.
+
+    ``chart``: the attitude chart of the boxes; default the paper's for its barrier, and the
+    barrier's own (:func:`gebc.levels.chart_for`) for the families of :mod:`gebc.barriers`.
+    """
     if name not in CONDITION_NAMES:
         raise InputError("condition", f"unknown condition {name!r}", f"choose one of {CONDITION_NAMES}")
-    quadratic = QuadraticCondition.try_compile(conditions, name)
-    return quadratic if quadratic is not None else GenericCondition(conditions, name)
+    if chart is None:
+        from .model import Barrier
+
+        if isinstance(conditions.barrier, Barrier):
+            chart = PAPER_CHART
+        else:
+            from .levels import chart_for
+
+            chart = chart_for(conditions.barrier)
+    quadratic = QuadraticCondition.try_compile(conditions, name, chart)
+    return quadratic if quadratic is not None else GenericCondition(conditions, name, chart=chart)
 
 
 @dataclass

@@ -74,6 +74,12 @@ class SliceResult:
     witness: dict | None = None
     value: float | None = None  # after the monotone clip, filled in by the envelope
     target: float | None = None  # early clip: the |Omega| this slice was first asked to prove
+    # barrier families (gebc.levels): theta_lo/hi then hold the slice's natural angle (or, for a
+    # custom B, its level); level_lo/hi enclose the B values of the slice; discontinuous: the
+    # controller's law may be discontinuous in the slice (True), is proven continuous (False)
+    level_lo: float | None = None
+    level_hi: float | None = None
+    discontinuous: bool | None = None
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -135,13 +141,26 @@ class EnvelopeResult:
         n = len(self.envelopes[0].slices)
         step = every or max(1, n // 10)
         rows = [i for i in range(n) if (i + 1) % step == 0 or i == 0 or i == n - 1]
-        head = f"{'theta (deg)':>12} " + " ".join(f"{name:>12}" for name in names) + f" {'cap':>10}"
-        lines = [head, "-" * len(head)]
+        label, degrees = self.coordinate
+        column = f"{label} (deg)" if degrees else label
+        width = max(12, len(column))
+        head = f"{column:>{width}} " + " ".join(f"{name:>12}" for name in names) + f" {'cap':>10}"
+        lines = ([f"barrier: {self.barrier['kind']} '{self.barrier['name']}', B = {self.barrier['expression']}"
+                  + (f"; restricted to where {', '.join(o['name'] for o in self.barrier['others'])} {'hold' if len(self.barrier['others']) > 1 else 'holds'}" if self.barrier.get("others") else "")]
+                 if "kind" in self.barrier else [])
+        lines += [head, "-" * len(head)]
         for i in rows:
             s0 = self.envelopes[0].slices[i]
             vals = " ".join(f"{e.slices[i].value:12.4f}" for e in self.envelopes)
-            lines.append(f"{math.degrees(s0.theta_hi):12.2f} {vals} {s0.cap:10.4f}")
+            at = f"{math.degrees(s0.theta_hi):.2f}" if degrees else f"{s0.theta_hi:.4f}"
+            lines.append(f"{at:>{width}} {vals} {s0.cap:10.4f}")
         lines.append("")
+        for e in self.envelopes:
+            if any(s.discontinuous for s in e.slices):
+                flagged = [s.index for s in e.slices if s.discontinuous]
+                lines.append(f"{e.name}: WARNING: its law may be discontinuous in {len(flagged)} of {len(e.slices)} slices (an atan2 branch cut, e.g. "
+                             "Euler yaw = +-pi, may lie in them): the values are proven for the law as written, but the barrier "
+                             "argument needs a locally Lipschitz closed loop there")
         for e in self.envelopes:
             limits = {k: sum(s.limit == k for s in e.slices) for k in sorted({s.limit for s in e.slices})}
             worst = max([s.v_hi - s.v_lo for s in e.slices if s.v_hi is not None and s.limit != "clip"], default=0.0)
@@ -165,6 +184,14 @@ class EnvelopeResult:
         return self.summary()
 
     # --- files ----------------------------------------------------------------------------
+    @property
+    def coordinate(self) -> tuple[str, bool]:
+        """(the slices' coordinate, whether it is an angle in degrees): theta for the paper's
+        barrier, the family's own (:func:`gebc.levels.coordinate_label`) otherwise."""
+        if "kind" in self.barrier:
+            return self.barrier.get("coordinate", "level"), bool(self.barrier.get("coordinate_in_degrees", False))
+        return "theta", True
+
     def metrics(self, name: str, **options: Any):
         """:func:`gebc.metrics.envelope_metrics` of controller ``name`` (cap clipped at v_max)."""
         from .metrics import envelope_metrics

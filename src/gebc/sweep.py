@@ -419,6 +419,7 @@ def load_base(path: str | Path) -> tuple[dict, Any]:
     from .config import ConfigError, load_scenario, scenario_from_dict
 
     scenario = load_scenario(path)
+    scenario.require_paper_barrier("gebc sweep / gebc tune")
     data = materialize_controllers(scenario.source)
     data.setdefault("name", scenario.name)
     try:

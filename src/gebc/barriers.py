@@ -1,0 +1,410 @@
+"""Barrier families on SO(3): the safe sets an engineer has to respect, each one function B(R).
+
+The paper verifies one safe set, a cone about the identity (:class:`gebc.model.Barrier`, sliced
+by the rotation angle theta). The families here are written once as SymPy expressions of the
+rotation matrix ``R`` (body to world); :class:`gebc.conditions.Conditions` derives ``B'`` and
+``B''`` from ``R' = R hat(Omega)`` and the dynamics, the same definition for every family:
+
+* :class:`AttitudeCone` -- rotation angle from a reference ``R_d`` below ``acos(1 - D)``:
+  ``B = D - 1 + (tr(R_d^T R) - 1) / 2``;
+* :class:`Tilt` -- the body z axis within ``alpha`` of the world vertical (yaw free):
+  ``B = e3^T R e3 - cos(alpha)``;
+* :class:`Pointing` -- body axis ``b`` within ``alpha`` of an inertial direction ``v``
+  (camera, antenna): ``B = v^T R b - cos(alpha)``;
+* :class:`KeepOut` -- body axis ``b`` at least ``beta`` away from ``v`` (sun avoidance):
+  ``B = cos(beta) - v^T R b``;
+* :class:`CustomBarrier` -- any ``B(R)`` written once in SymPy (like
+  :meth:`gebc.controllers.Controller.from_function`) or as a string over ``R11 .. R33``.
+
+Every family is sliced by its level ``b = B(R)`` from its largest value down to 0; the cone
+families also name the angle the level stands for (``level = cos(angle) - cos(alpha)`` for tilt
+and pointing), which is what the envelope plots are drawn against.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, field
+from typing import Callable, ClassVar, Sequence
+
+import numpy as np
+import sympy as sp
+
+from .errors import InputError
+from .model import GebcGains, RootChoice, check_gains, exact, finite_number, finite_vector
+
+#: The rotation matrix as symbols ``R11 .. R33`` (row, column; 1-based as in the TOML strings).
+R_SYMBOLS = sp.Matrix(3, 3, lambda i, j: sp.Symbol(f"R{i + 1}{j + 1}", real=True))
+BARRIER_KINDS = ("attitude_cone", "tilt", "pointing", "keep_out", "custom")
+
+
+def unit_axis(value: object, key: str) -> tuple[tuple[float, ...], sp.Matrix]:
+    """A direction: the float unit vector and its EXACT symbolic normalisation.
+
+    A zero vector is refused; a non-unit one is normalised with a warning (users write
+    ``[1, 1, 0]`` for a diagonal; refusing it would only make them type square roots).
+    """
+    v = finite_vector(value, key)
+    norm = math.sqrt(sum(x * x for x in v))
+    if norm == 0:
+        raise InputError(key, "a direction cannot be the zero vector", "give a non-zero 3-vector, e.g. [0, 0, 1]")
+    if abs(norm - 1.0) > 1e-12:
+        warnings.warn(f"{key} = {list(v)} is not a unit vector; normalised to {[x / norm for x in v]}", stacklevel=3)
+    ev = sp.Matrix([exact(x) for x in v])
+    length = sp.sqrt(sum((x**2 for x in ev), sp.Integer(0)))
+    return tuple(x / norm for x in v), ev / length
+
+
+def open_angle(value: object, key: str) -> float:
+    """An angle in (0, pi) (radians)."""
+    a = finite_number(value, key)
+    if not 0 < a < math.pi:
+        raise InputError(key, f"must lie in (0, pi) rad, got {a}", "give the half-angle of the cone in radians (or use the *_deg key)")
+    return a
+
+
+@dataclass(frozen=True)
+class GeometricBarrier(GebcGains):
+    """Common interface of the barrier families (see the module docstring).
+
+    ``expression(R)``: B over any 3x3 matrix (SymPy); ``level_max``: the largest value of B on
+    SO(3) (the envelope's first slice starts there), exact where known; ``angle_label``: the
+    natural angle of a cone family (how :mod:`gebc.levels` slices and plots it).
+    """
+
+    kind: ClassVar[str] = ""
+    angle_label: ClassVar[str | None] = None
+
+    def expression(self, R: sp.Matrix) -> sp.Expr:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    @property
+    def label(self) -> str:
+        return getattr(self, "name", None) or self.kind
+
+    @property
+    def level_max(self) -> float:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def value(self, R: np.ndarray) -> np.ndarray:
+        """B at rotation matrices (..., 3, 3), numerically (simulation, sampling; not rigorous)."""
+        f = _numeric(self)
+        R = np.asarray(R, dtype=float)
+        out = f(*[R[..., i, j] for i in range(3) for j in range(3)])
+        return np.broadcast_to(np.asarray(out, dtype=float), R.shape[:-2]).copy()
+
+    def as_dict(self) -> dict:
+        d = {"kind": self.kind, "name": self.label, "lambda1": self.lambda1, "lambda2": self.lambda2, "cap_mu1": self.cap_mu1,
+             "mu1": self.mu1, "mu2": self.mu2, "level_max": self.level_max, "expression": str(self.expression(R_SYMBOLS))}
+        d.update(self.parameters())
+        from .levels import coordinate_label
+
+        d["coordinate"], d["coordinate_in_degrees"] = coordinate_label(self)
+        return d
+
+    def parameters(self) -> dict:
+        return {}
+
+    def _gains(self, key: str) -> None:
+        l1, l2 = check_gains(self.lambda1, self.lambda2, self.cap_mu1, key)
+        object.__setattr__(self, "lambda1", l1)
+        object.__setattr__(self, "lambda2", l2)
+
+
+_NUMERIC: dict[int, Callable] = {}
+
+
+def _numeric(barrier: GeometricBarrier) -> Callable:
+    key = id(barrier)
+    f = _NUMERIC.get(key)
+    if f is None:
+        f = _NUMERIC[key] = sp.lambdify(list(R_SYMBOLS), barrier.expression(R_SYMBOLS), modules="numpy")
+    return f
+
+
+@dataclass(frozen=True)
+class AttitudeCone(GeometricBarrier):
+    """Rotation angle from ``reference`` (R_d, default I) at most ``acos(1 - D)``."""
+
+    D: float
+    lambda1: float
+    lambda2: float
+    cap_mu1: RootChoice = "larger"
+    reference: tuple[tuple[float, ...], ...] | None = None
+    name: str | None = None
+    kind: ClassVar[str] = "attitude_cone"
+    angle_label: ClassVar[str | None] = "angle from the reference attitude"
+
+    def __post_init__(self) -> None:
+        key = f"barriers.{self.label}"
+        D = finite_number(self.D, f"{key}.D")
+        if not 0 < D < 2:
+            raise InputError(f"{key}.D", f"must lie in (0, 2), got {D}", "D = 1 - cos(theta_safe)")
+        object.__setattr__(self, "D", D)
+        self._gains(key)
+        if self.reference is not None:
+            Rd = np.array([finite_vector(row, f"{key}.reference[{i}]") for i, row in enumerate(self.reference)]) if len(self.reference) == 3 else None
+            if Rd is None or Rd.shape != (3, 3):
+                raise InputError(f"{key}.reference", "expected a 3x3 rotation matrix")
+            if not (np.allclose(Rd.T @ Rd, np.eye(3), atol=1e-9) and np.linalg.det(Rd) > 0):
+                raise InputError(f"{key}.reference", "is not a rotation matrix (R^T R = I, det R = 1 to 1e-9)", "give the reference attitude's rotation matrix, body to world")
+            object.__setattr__(self, "reference", tuple(tuple(float(x) for x in row) for row in Rd))
+
+    def expression(self, R: sp.Matrix) -> sp.Expr:
+        Rd = sp.eye(3) if self.reference is None else sp.Matrix(3, 3, lambda i, j: exact(self.reference[i][j]))
+        return exact(self.D) - 1 + ((Rd.T * R).trace() - 1) / 2
+
+    @property
+    def level_max(self) -> float:
+        return self.D
+
+    def parameters(self) -> dict:
+        return {"D": self.D, "reference": None if self.reference is None else [list(r) for r in self.reference]}
+
+
+@dataclass(frozen=True)
+class Tilt(GeometricBarrier):
+    """The body z axis within ``alpha`` (rad) of the world vertical, any yaw: ``e3^T R e3 - cos alpha``."""
+
+    alpha: float
+    lambda1: float
+    lambda2: float
+    cap_mu1: RootChoice = "larger"
+    name: str | None = None
+    kind: ClassVar[str] = "tilt"
+    angle_label: ClassVar[str | None] = "tilt angle"
+
+    def __post_init__(self) -> None:
+        key = f"barriers.{self.label}"
+        object.__setattr__(self, "alpha", open_angle(self.alpha, f"{key}.alpha"))
+        self._gains(key)
+
+    def expression(self, R: sp.Matrix) -> sp.Expr:
+        return R[2, 2] - sp.cos(exact(self.alpha))
+
+    @property
+    def level_max(self) -> float:
+        return 1.0 - math.cos(self.alpha)
+
+    def parameters(self) -> dict:
+        return {"alpha": self.alpha}
+
+
+@dataclass(frozen=True)
+class Pointing(GeometricBarrier):
+    """Body ``axis`` within ``alpha`` (rad) of the inertial ``direction``: ``v^T R b - cos alpha``."""
+
+    axis: tuple[float, ...]
+    direction: tuple[float, ...]
+    alpha: float
+    lambda1: float
+    lambda2: float
+    cap_mu1: RootChoice = "larger"
+    name: str | None = None
+    kind: ClassVar[str] = "pointing"
+    angle_label: ClassVar[str | None] = "pointing error"
+    _exact: tuple = field(default=(), repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        key = f"barriers.{self.label}"
+        b, eb = unit_axis(self.axis, f"{key}.axis")
+        v, ev = unit_axis(self.direction, f"{key}.direction")
+        object.__setattr__(self, "axis", b)
+        object.__setattr__(self, "direction", v)
+        object.__setattr__(self, "_exact", (eb, ev))
+        object.__setattr__(self, "alpha", open_angle(self.alpha, f"{key}.alpha"))
+        self._gains(key)
+
+    def alignment(self, R: sp.Matrix) -> sp.Expr:
+        eb, ev = self._exact
+        return (ev.T * R * eb)[0]
+
+    def expression(self, R: sp.Matrix) -> sp.Expr:
+        return self.alignment(R) - sp.cos(exact(self.alpha))
+
+    @property
+    def level_max(self) -> float:
+        return 1.0 - math.cos(self.alpha)
+
+    def parameters(self) -> dict:
+        return {"axis": list(self.axis), "direction": list(self.direction), "alpha": self.alpha}
+
+
+@dataclass(frozen=True)
+class KeepOut(GeometricBarrier):
+    """Body ``axis`` at least ``beta`` (rad) away from the inertial ``direction``: ``cos beta - v^T R b``."""
+
+    axis: tuple[float, ...]
+    direction: tuple[float, ...]
+    beta: float
+    lambda1: float
+    lambda2: float
+    cap_mu1: RootChoice = "larger"
+    name: str | None = None
+    kind: ClassVar[str] = "keep_out"
+    angle_label: ClassVar[str | None] = "angle from the keep-out direction"
+    _exact: tuple = field(default=(), repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        key = f"barriers.{self.label}"
+        b, eb = unit_axis(self.axis, f"{key}.axis")
+        v, ev = unit_axis(self.direction, f"{key}.direction")
+        object.__setattr__(self, "axis", b)
+        object.__setattr__(self, "direction", v)
+        object.__setattr__(self, "_exact", (eb, ev))
+        object.__setattr__(self, "beta", open_angle(self.beta, f"{key}.beta"))
+        self._gains(key)
+
+    def expression(self, R: sp.Matrix) -> sp.Expr:
+        eb, ev = self._exact
+        return sp.cos(exact(self.beta)) - (ev.T * R * eb)[0]
+
+    @property
+    def level_max(self) -> float:
+        return 1.0 + math.cos(self.beta)
+
+    def parameters(self) -> dict:
+        return {"axis": list(self.axis), "direction": list(self.direction), "beta": self.beta}
+
+
+@dataclass(frozen=True)
+class CustomBarrier(GeometricBarrier):
+    """Any ``B(R)``: a SymPy expression over :data:`R_SYMBOLS`, sliced by level from
+    ``level_max`` (an upper bound of B on SO(3): give a tight one, or let
+    :func:`gebc.levels.level_upper_bound` enclose it by branch and bound) down to 0."""
+
+    formula: sp.Expr
+    lambda1: float
+    lambda2: float
+    cap_mu1: RootChoice = "larger"
+    name: str | None = "custom"
+    upper: float | None = None
+    kind: ClassVar[str] = "custom"
+
+    def __post_init__(self) -> None:
+        key = f"barriers.{self.label}"
+        expr = self.formula
+        if isinstance(expr, str):
+            expr = parse_barrier(expr, f"{key}.expression")
+        expr = sp.sympify(expr)
+        stray = sorted(map(str, expr.free_symbols - set(R_SYMBOLS)))
+        if stray:
+            raise InputError(f"{key}.expression", f"B must be a function of R alone; it uses {stray}", "write it over R11 .. R33 (the entries of R, body to world) and numbers")
+        if not expr.free_symbols:
+            raise InputError(f"{key}.expression", f"B = {expr} does not depend on R", "a constant barrier certifies nothing")
+        object.__setattr__(self, "formula", expr)
+        if self.upper is not None:
+            object.__setattr__(self, "upper", finite_number(self.upper, f"{key}.level_max", positive=True))
+        self._gains(key)
+
+    @classmethod
+    def from_function(cls, function: Callable[[sp.Matrix], sp.Expr], *, lambda1: float, lambda2: float, cap_mu1: RootChoice = "larger",
+                      name: str = "custom", level_max: float | None = None) -> "CustomBarrier":
+        """Wrap ``function(R) -> B`` written once with SymPy operations on a 3x3 matrix."""
+        return cls(sp.sympify(function(R_SYMBOLS)), lambda1, lambda2, cap_mu1, name, level_max)
+
+    def expression(self, R: sp.Matrix) -> sp.Expr:
+        return self.formula.subs({R_SYMBOLS[i, j]: R[i, j] for i in range(3) for j in range(3)}, simultaneous=True)
+
+    @property
+    def level_max(self) -> float:
+        if self.upper is None:
+            from .levels import level_upper_bound
+
+            object.__setattr__(self, "upper", level_upper_bound(self))
+        return float(self.upper)
+
+    def parameters(self) -> dict:
+        return {"expression": str(self.formula)}
+
+
+def parse_barrier(text: str, key: str) -> sp.Expr:
+    """A barrier written as text over ``R11 .. R33`` (and pi, sqrt, sin, cos, ...)."""
+    from sympy.parsing.sympy_parser import parse_expr, standard_transformations
+
+    allowed = {str(s): s for s in R_SYMBOLS}
+    allowed.update({"pi": sp.pi, "sqrt": sp.sqrt, "sin": sp.sin, "cos": sp.cos, "tan": sp.tan, "exp": sp.exp, "log": sp.log,
+                    "acos": sp.acos, "asin": sp.asin, "atan": sp.atan, "atan2": sp.atan2, "Abs": sp.Abs, "abs": sp.Abs})
+    try:
+        expr = parse_expr(text, local_dict=allowed, global_dict={"Integer": sp.Integer, "Float": sp.Float, "Rational": sp.Rational, "Symbol": sp.Symbol},
+                          transformations=standard_transformations)
+    except Exception as err:  # noqa: BLE001 - any parse failure is the user's text
+        raise InputError(key, f"cannot read {text!r} as an expression: {err}", "write B over R11 .. R33, e.g. 'R33 - cos(0.5)'") from None
+    # floats in the text stand for their decimal value: keep them exact as written
+    return sp.nsimplify(expr, rational=True) if expr.has(sp.Float) else expr
+
+
+def barrier_from_dict(data: dict, index: int) -> GeometricBarrier | "object":
+    """One ``[[barriers]]`` table -> a barrier (the paper's cone about I stays the fast
+    :class:`gebc.model.Barrier`, sliced by theta)."""
+    from .model import Barrier
+
+    key = f"barriers[{index}]"
+    if not isinstance(data, dict):
+        raise InputError(key, "expected a table ([[barriers]])")
+    kind = data.get("kind")
+    if kind not in BARRIER_KINDS:
+        raise InputError(f"{key}.kind", f"unknown barrier kind {kind!r}", f"choose one of {list(BARRIER_KINDS)}")
+    allowed = {"kind", "name", "lambda1", "lambda2", "cap_mu1"} | {
+        "attitude_cone": {"D", "reference"},
+        "tilt": {"alpha", "alpha_deg"},
+        "pointing": {"axis", "direction", "alpha", "alpha_deg"},
+        "keep_out": {"axis", "direction", "beta", "beta_deg"},
+        "custom": {"expression", "level_max"},
+    }[kind]
+    unknown = sorted(set(data) - allowed)
+    if unknown:
+        raise InputError(f"{key}.{unknown[0]}", f"unknown key{'s' if len(unknown) > 1 else ''} {unknown} for kind = '{kind}'", f"allowed keys: {sorted(allowed)}")
+    for k in ("lambda1", "lambda2"):
+        if k not in data:
+            raise InputError(f"{key}.{k}", "required key is missing", "the GEBC gains s^2 + lambda2 s + lambda1 of this barrier")
+    name = data.get("name", kind)
+    if not isinstance(name, str) or not name:
+        raise InputError(f"{key}.name", f"expected a non-empty string, got {name!r}")
+    gains = dict(lambda1=data["lambda1"], lambda2=data["lambda2"], cap_mu1=data.get("cap_mu1", "larger"))
+
+    def angle(k: str) -> float:
+        if (k in data) == (f"{k}_deg" in data):
+            raise InputError(f"{key}.{k}", f"give exactly one of {k} (rad) or {k}_deg")
+        return data[k] if k in data else math.radians(finite_number(data[f"{k}_deg"], f"{key}.{k}_deg"))
+
+    def need(k: str) -> object:
+        if k not in data:
+            raise InputError(f"{key}.{k}", f"required for kind = '{kind}'")
+        return data[k]
+
+    try:
+        if kind == "attitude_cone":
+            if "reference" not in data:
+                return Barrier(need("D"), **gains)
+            return AttitudeCone(need("D"), reference=data["reference"], name=name, **gains)
+        if kind == "tilt":
+            return Tilt(angle("alpha"), name=name, **gains)
+        if kind == "pointing":
+            return Pointing(need("axis"), need("direction"), angle("alpha"), name=name, **gains)
+        if kind == "keep_out":
+            return KeepOut(need("axis"), need("direction"), angle("beta"), name=name, **gains)
+        text = need("expression")
+        if not isinstance(text, str):
+            raise InputError(f"{key}.expression", f"expected a string, got {text!r}")
+        return CustomBarrier(text, name=name, upper=data.get("level_max"), **gains)
+    except InputError as err:
+        # the families name their keys barriers.NAME.*; in a file the table's index is clearer
+        raise InputError(err.field.replace(f"barriers.{name}", key), err.problem, err.fix) from None
+
+
+def describe(barrier: object) -> str:
+    """One line for summaries."""
+    if isinstance(barrier, GeometricBarrier):
+        p = ", ".join(f"{k} = {v}" for k, v in barrier.parameters().items() if v is not None)
+        return f"{barrier.kind} '{barrier.label}' ({p}), lambda1 = {barrier.lambda1}, lambda2 = {barrier.lambda2}"
+    return f"attitude_cone (D = {barrier.D}), lambda1 = {barrier.lambda1}, lambda2 = {barrier.lambda2}"  # type: ignore[attr-defined]
+
+
+def intersection_names(barriers: Sequence[object]) -> list[str]:
+    """Names of several barriers, checked unique (they name output directories)."""
+    names = [b.label if isinstance(b, GeometricBarrier) else "attitude_cone" for b in barriers]
+    if len(set(names)) != len(names):
+        raise InputError("barriers", f"barrier names must be unique, got {names}", "set name = '...' on each [[barriers]] table")
+    return names
