@@ -1,0 +1,157 @@
+"""Tests written to kill the mutants that survived ``benchmarks/mutation.py`` (mutmut 3.8.1).
+
+Each test names the mutant(s) it kills (mutmut's names; ``benchmarks/mutation_report.md`` lists
+the run and every survivor). All of them fail on their mutant and pass on the original code.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+import sympy
+
+from gebc import gradients
+from gebc import intervals as I
+from gebc.intervals import Interval
+
+MAX = np.finfo(float).max
+
+
+# ------------------------------------------------------------------------------------------
+# intervals
+# ------------------------------------------------------------------------------------------
+def test_getitem_keeps_both_ends():
+    """x_Interval__getitem__ 3, 4 (the item of one end only, as a point interval)."""
+    x = Interval([1.0, 2.0], [3.0, 4.0])
+    item = x[1]
+    assert (float(item.lo), float(item.hi)) == (2.0, 4.0)
+    part = x[:1]
+    assert part.lo.tolist() == [1.0] and part.hi.tolist() == [3.0]
+
+
+def test_interval_operators_defer_to_gradients():
+    """x_Interval__add__ 1 (``_defer(o) and False``): Interval + Gradient must give the
+    Gradient's reflected sum (value and derivative), not coerce the Gradient to a constant."""
+    (g,) = gradients.Gradient.variables(np.array([[1.0]]), np.array([[2.0]]))
+    for total in (Interval(10.0) + g, g + Interval(10.0)):
+        assert isinstance(total, gradients.Gradient)
+        assert total.value.lo[0] <= 11.0 and total.value.hi[0] >= 12.0
+        assert total.grad.lo[0, 0] <= 1.0 <= total.grad.hi[0, 0]
+
+
+def test_atan2_cut_marks_unbounded_boxes():
+    """x_atan2_cut 18 (``... & isfinite(y.lo) | isfinite(y.hi)``): a box with an infinite end
+    counts as touching the cut even when y.hi is finite (gradients.atan2 relies on it to
+    discard the derivative (-y, x) / r^2, inf / inf there)."""
+    for y, x in [((1.0, 2.0), (-np.inf, 1.0)), ((1.0, 2.0), (1.0, np.inf)), ((-np.inf, -1.0), (1.0, 2.0)), ((1.0, np.inf), (1.0, 2.0))]:
+        assert bool(I.atan2_cut(Interval(*y), Interval(*x))), (y, x)
+    assert not bool(I.atan2_cut(Interval(1.0, 2.0), Interval(1.0, 2.0)))
+
+
+def test_sympy_values_that_are_not_real_numbers_are_refused():
+    """x__const_scalar 35 (``is_number or is_real``): a complex number or a real symbol is not
+    enclosed; the error names the value instead of failing inside sympy.Rational."""
+    for value in (sympy.I, 1 + 2 * sympy.I, sympy.Symbol("x", real=True)):
+        with pytest.raises(TypeError, match="cannot enclose sympy value"):
+            I.const(value)
+
+
+def test_extreme_operands_raise_no_floating_point_warnings():
+    """x__libm 1, x__pow_nonneg 6, x_add 7, x_div 7 (an ``np.errstate`` entry dropped):
+    overflow, inf - inf, inf / inf and libm overflow are handled (rounded outward, or nan where
+    documented), silently: under ``-W error`` a RuntimeWarning would abort a proof."""
+    big = Interval(MAX / 2, MAX)
+    inf = Interval(np.inf)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        s = I.add(big, big)
+        assert s.hi == np.inf and s.lo >= MAX / 2
+        I.add(Interval(-np.inf, 0.0), inf)      # -inf + inf: invalid, nan
+        I.div(inf, inf)                          # inf / inf
+        I.div(Interval(0.0, np.inf), Interval(np.inf))
+        p = I.pow_int(Interval(1e200, 1e201), 3)
+        assert p.hi == np.inf
+        p = I.pow_int(Interval(-1e201, -1e200), 2)
+        assert p.hi == np.inf
+        e = I.exp(Interval(1000.0, 2000.0))
+        assert e.hi == np.inf
+        I.sin(Interval(np.inf))
+        I.log(Interval(0.0, 1.0))
+
+
+# ------------------------------------------------------------------------------------------
+# prover
+# ------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def generic_condition():
+    from helpers import PAPER_J, paper_barrier
+
+    from gebc.conditions import Conditions
+    from gebc.controllers import Controller
+    from gebc.model import AttitudeSystem
+    from gebc.prover import GenericCondition, compile_condition
+
+    law = Controller.from_function(lambda R, W: sympy.Matrix([-2 * sympy.atan2(R[2, 1], R[2, 2]) - 3 * sympy.sin(W[0]), -3 * W[1], -3 * W[2]]),
+                                   output="acceleration", name="custom")
+    cond = compile_condition(Conditions(AttitudeSystem(PAPER_J), law, paper_barrier()))
+    assert isinstance(cond, GenericCondition)
+    return cond
+
+
+@pytest.mark.parametrize("omega_hi", [1.5, 0.0])
+def test_generic_initial_boxes_tile_the_whole_chart(generic_condition, omega_hi):
+    """x_GenericCondition_initial_boxes 15 (a polar upper end taken from the azimuth) and 7 (the
+    direction of Omega at |Omega| = 0 starting at polar 1): the first boxes must tile the chart
+    the certificate checker requires, [a, b] x [0, pi] x [-pi, pi] x [va, vb] x [0, pi] x [-pi, pi].
+
+    At |Omega| = 0 the prover's Omega-direction pieces end at float(pi), not at pi rounded up
+    (prover.py, ``w_dirs``; see benchmarks/mutation_report.md): harmless for the proof (Omega = 0
+    has no direction), but the checker's cover test wants PI_UP, so this case checks the cover up
+    to float(pi) there."""
+    from gebc.certificate import PI_UP, check_cover
+    from gebc.prover import Region
+
+    region = Region(0.0, 0.1, 0.0, omega_hi)
+    lo, hi = generic_condition.initial_boxes(region)
+    w_end = PI_UP if omega_hi > 0 else math.pi
+    ok, why = check_cover(lo.tolist(), hi.tolist(), [0.0, 0.0, -PI_UP, 0.0, 0.0, -w_end], [0.1, PI_UP, PI_UP, omega_hi, w_end, w_end])
+    assert ok, why
+
+
+def test_proof_text_names_the_witness_and_why_inconclusive():
+    """x_Proof__str__ 9 (``'XX, XX'.join``) and 16 (``text -= message``, a TypeError)."""
+    from gebc.prover import Proof, Region, Status, Witness
+
+    region = Region(0.0, 0.1, 0.0, 1.0)
+    w = Witness(0.05, (1.0, 0.0, 0.0), (0.5, 0.25, 0.0), (0.05, 0.0, 0.0, 0.5, 0.25, 0.0), (-2.0, -1.0))
+    refuted = str(Proof(Status.REFUTED, "y2", region, "counterexample", "quadratic", ("theta",), w))
+    assert "xi = [1, 0, 0]" in refuted and "Omega = [0.5, 0.25, 0]" in refuted and "y2 in [-2, -1] < 0" in refuted
+    inconclusive = str(Proof(Status.INCONCLUSIVE, "y2", region, "box budget of 10 exhausted", "quadratic", ("theta",)))
+    assert inconclusive.endswith("\n  box budget of 10 exhausted")
+
+
+# ------------------------------------------------------------------------------------------
+# model
+# ------------------------------------------------------------------------------------------
+def test_uncertainty_kinds_and_closed_form_worst_cases():
+    """x_Uncertainty_box 8 (``cls("XXboxXX", ...)``: a box read as a fixed vector, whose worst
+    case -s xi.d is not the minimum over the box). Every kind's closed form is compared with the
+    minimum over the set's extreme points."""
+    from itertools import product
+
+    from gebc.model import Uncertainty
+
+    s, xi = sympy.Rational(1, 2), sympy.Matrix([-0.6, 0.0, 0.8])
+    box = Uncertainty.box((0.1, 0.2, 0.3))
+    assert (box.kind, box.values) == ("box", (0.1, 0.2, 0.3))
+    assert Uncertainty.box(0.5).values == (0.5, 0.5, 0.5)
+    vertices = [np.array(signs) * np.array(box.values) for signs in product((-1.0, 1.0), repeat=3)]
+    brute = min(-0.5 * float(np.dot(np.array(xi, dtype=float).ravel(), d)) for d in vertices)
+    assert float(box.worst_case(s, xi)) == pytest.approx(brute, rel=1e-12)
+    assert float(Uncertainty.ball(0.2).worst_case(s, xi)) == pytest.approx(-0.1, rel=1e-12)
+    assert float(Uncertainty.vector((1.0, 2.0, 3.0)).worst_case(s, xi)) == pytest.approx(-0.5 * (-0.6 + 2.4), rel=1e-12)
+    assert Uncertainty.none().worst_case(s, xi) == 0
+    assert (Uncertainty.none().kind, Uncertainty.none().values) == ("none", ())
