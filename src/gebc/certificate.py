@@ -696,7 +696,7 @@ def _load(cert: dict | str | Path) -> dict:
 # the condition itself: rebuilt from the recorded scenario, never taken from the certificate
 # ------------------------------------------------------------------------------------------
 #: keys gebc adds to a certificate's record of the scenario file (they are no TOML keys)
-SCENARIO_METADATA = ("path", "controller")
+SCENARIO_METADATA = ("path", "controller", "barrier_name")
 _CHART_POINT = sp.symbols("theta polar azimuth", real=True)
 _CHART_W = sp.symbols("w1:4", real=True)
 _CHART_GENERIC = sp.symbols("r polar_w azimuth_w", real=True)
@@ -722,13 +722,13 @@ def scenario_conditions(scenario: dict, controller: str | None = None) -> Any:
         raise ValueError(f"the recorded scenario is not a table: {scenario!r}")
     source = {k: v for k, v in scenario.items() if k not in SCENARIO_METADATA}
     name = controller if controller is not None else scenario.get("controller")
-    if not source or not {"system", "barrier", "controllers"} <= set(source):
+    if not source or not {"system", "controllers"} <= set(source) or not {"barrier", "barriers"} & set(source):
         raise ValueError("the certificate records no scenario to rebuild its condition from")
     if name is None:
         raise ValueError("the certificate's scenario names no controller")
     try:
         sc = scenario_from_dict(source)
-        return Conditions(sc.system, sc.controller(str(name)), sc.barrier)
+        return Conditions(sc.system, sc.controller(str(name)), sc.barrier_named(scenario.get("barrier_name")))
     except ValueError as err:
         raise ValueError(f"the recorded scenario does not build: {err}") from None
 

@@ -199,20 +199,24 @@ def verify(
     certificate: Optional[Path] = typer.Option(None, help="write a re-checkable certificate (JSON) here; with several controllers, one file each (NAME inserted before the suffix)"),
     backend: str = typer.Option("gebc", help="decider: gebc (rigorous branch and bound), z3 (exact, polynomial conditions), dreal (delta-complete, optional), codac (interval contractors)"),
     timeout: float = typer.Option(60.0, help="per-query wall-clock limit for the z3 / dreal / codac backends (s)"),
+    barrier: Optional[str] = typer.Option(None, help="with several [[barriers]]: the one whose conditions to decide (its name)"),
 ) -> None:
     """Prove CONDITION >= 0 on a region, or refute it with a proven counterexample.
 
-    Exit status: 0 Verified, 1 Refuted, 3 Inconclusive (the worst over the controllers).
+    The region is theta (the rotation angle from the identity) x |Omega| for every barrier; for a
+    barrier family of [[barriers]] the conditions are that barrier's (its envelope slices by
+    level instead: gebc envelope). Exit status: 0 Verified, 1 Refuted, 3 Inconclusive (the worst
+    over the controllers).
     """
     from .conditions import Conditions
     from .config import load_scenario
-    from .prover import Region, compile_condition, prove
+    from .prover import PAPER_CHART, Region, compile_condition, prove
     from .results import save_certificate
 
     try:
         _require_backend(backend)
         sc = load_scenario(scenario)
-        sc.require_paper_barrier("gebc verify")
+        chosen = sc.barrier_named(barrier)
         region = Region(theta[0], theta[1], omega[0], omega[1])
         ctrls = [sc.controller(controller)] if controller else sc.controllers
         codes = []
@@ -220,16 +224,17 @@ def verify(
             if backend != "gebc":
                 from .backends import decide
 
-                result = decide(backend, Conditions(sc.system, c, sc.barrier), region, condition=condition, timeout=timeout)
+                result = decide(backend, Conditions(sc.system, c, chosen), region, condition=condition, timeout=timeout)
                 typer.echo(f"[{c.name}] {result}")
                 codes.append({"Verified": 0, "Refuted": 1}.get(str(result.status), 3))
                 continue
-            compiled = compile_condition(Conditions(sc.system, c, sc.barrier), condition)
+            compiled = compile_condition(Conditions(sc.system, c, chosen), condition, chart=PAPER_CHART)
             proof = prove(compiled.conditions, region, delta, max_boxes=max_boxes, keep_leaves=certificate is not None, compiled=compiled)
             typer.echo(f"[{c.name}] {proof}")
             if certificate is not None:
                 path = certificate if len(ctrls) == 1 else certificate.with_name(f"{certificate.stem}-{c.name}{certificate.suffix or '.json'}")
-                save_certificate(proof, compiled, path, scenario={"name": sc.name, "path": str(scenario), "controller": c.name, **sc.source})
+                record = {"name": sc.name, "path": str(scenario), "controller": c.name, **({"barrier_name": barrier} if barrier else {}), **sc.source}
+                save_certificate(proof, compiled, path, scenario=record)
                 typer.echo(f"  certificate: {path}")
             codes.append(0 if proof.verified else (1 if proof.refuted else 3))
     except (GebcError, ValueError) as err:
@@ -329,6 +334,7 @@ def export_smt_command(
     condition: str = typer.Option("y2", help="condition to export"),
     dialect: str = typer.Option("dreal", help="dreal (its function names) or smtlib (standard QF_NRA, polynomial conditions)"),
     output: Optional[Path] = typer.Option(None, "-o", "--output", help="file to write (default: stdout)"),
+    barrier: Optional[str] = typer.Option(None, help="with several [[barriers]]: the one whose conditions to export (its name)"),
 ) -> None:
     """Export the negated query over a region as SMT-LIB2 (sat = counterexample, unsat = verified)."""
     from .backends.smtlib import export_smt
@@ -338,11 +344,11 @@ def export_smt_command(
 
     try:
         sc = load_scenario(scenario)
-        sc.require_paper_barrier("gebc export-smt")
+        chosen = sc.barrier_named(barrier)
         if dialect not in ("dreal", "smtlib"):
             raise InputError("dialect", f"unknown dialect {dialect!r}", "use dreal or smtlib")
         c = sc.controller(controller) if controller else sc.controllers[0]
-        text = export_smt(Conditions(sc.system, c, sc.barrier), Region(theta[0], theta[1], omega[0], omega[1]), condition=condition, dialect=dialect)
+        text = export_smt(Conditions(sc.system, c, chosen), Region(theta[0], theta[1], omega[0], omega[1]), condition=condition, dialect=dialect)
     except (GebcError, ValueError) as err:
         _fail(err)
         return

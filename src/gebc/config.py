@@ -59,6 +59,19 @@ class Scenario:
         if not self.barriers:
             self.barriers = [self.barrier]
 
+    def barrier_named(self, name: str | None) -> Any:
+        """The barrier called ``name`` ([[barriers]] name, or its kind); ``None``: the only one."""
+        from .barriers import intersection_names
+
+        names = intersection_names(self.barriers)
+        if name is None:
+            if len(self.barriers) > 1:
+                raise InputError("barrier", f"the scenario has {len(names)} barriers {names}", "choose one with --barrier NAME")
+            return self.barrier
+        if name not in names:
+            raise InputError("barrier", f"no barrier named {name!r}", f"choose one of {names}")
+        return self.barriers[names.index(name)]
+
     def require_paper_barrier(self, what: str) -> None:
         """Refuse, naming the key, a command that supports only the paper's barrier ([barrier])."""
         from .model import Barrier

@@ -83,6 +83,10 @@ class AttitudeConstraint:
         return _columns(self._g(*state_arguments(R, W)), len(W))
 
     def barrier(self, R: np.ndarray) -> np.ndarray:
+        from .model import Barrier
+
+        if not isinstance(self.conditions.barrier, Barrier):  # a family of gebc.barriers: B(R) itself
+            return self.conditions.barrier.value(R)
         theta, _ = so3.log(R)
         return self.conditions.barrier.D - (1.0 - np.cos(theta))
 
@@ -129,6 +133,8 @@ def envelope_mismatch(result: Any, env: Any, conditions: Conditions) -> list[str
     """What differs between the model an envelope was proven for and ``conditions``."""
     ctrl, system, barrier = conditions.controller, conditions.system, conditions.barrier
     problems = []
+    if "kind" in result.barrier or not hasattr(barrier, "D") or hasattr(barrier, "kind"):
+        return ["the envelope skip looks states up by theta slices of the paper's barrier; this barrier is sliced by its level (no skip: filter.skip = false)"]
     if env.output != ctrl.output:
         problems.append(f"output {env.output!r} != {ctrl.output!r}")
     if _plain(env.parameters) != _plain(ctrl.parameters):
@@ -324,6 +330,10 @@ def check_authority(conditions: Conditions, tau_max: np.ndarray, samples: int = 
     At rest on ``theta = theta_safe``: ``y2 = a + b . tau`` with ``max_tau b.tau = |b| . tau_max``;
     checked on a Fibonacci lattice of rotation axes.
     """
+    from .model import Barrier
+
+    if not isinstance(conditions.barrier, Barrier):
+        return  # the families have no single boundary angle: infeasible steps are flagged as they happen
     k = np.arange(samples) + 0.5
     z = 1 - 2 * k / samples
     phi = np.pi * (1 + 5**0.5) * k

@@ -33,7 +33,7 @@ import sympy as sp
 
 from .. import optional
 from ..conditions import Conditions
-from ..prover import Region, Status, compile_condition
+from ..prover import PAPER_CHART, Region, Status, compile_condition
 from . import BackendResult, proven_witness, search_witness, stop_worker
 
 _VARS = sp.symbols("theta polar azimuth r polar_w azimuth_w", real=True)
@@ -215,7 +215,7 @@ def decide_codac(conditions: Conditions, region: Region, *, condition: str = "y2
         return result(Status.INCONCLUSIVE, f"codac failed: {payload}")
     if kind == "verified":
         return result(Status.VERIFIED, f"every box contracted to empty ({payload} boxes)", raw={"boxes": payload})
-    compiled = compile_condition(conditions, condition)
+    compiled = compile_condition(conditions, condition, chart=PAPER_CHART)
     if kind == "point":
         points, n = [payload[0]], payload[1]
         raw = {"boxes": n, "point": payload[0]}

@@ -27,7 +27,7 @@ import sympy as sp
 
 from ..conditions import OMEGA, STATE_SYMBOLS, THETA, XI, Conditions
 from ..errors import InputError
-from ..prover import Region, Status, compile_condition
+from ..prover import PAPER_CHART, Region, Status, compile_condition
 from . import BackendResult, proven_witness, search_witness, stop_worker
 from .smtlib import _state_expression
 
@@ -182,7 +182,7 @@ def decide_dreal(conditions: Conditions, region: Region, *, condition: str = "y2
     if r > region.omega_hi or r < region.omega_lo:
         target = min(max(r, region.omega_lo), region.omega_hi)
         omega = omega * (target / r) if r > 0 else np.array([0.0, 0.0, target])
-    compiled = compile_condition(conditions, condition)
+    compiled = compile_condition(conditions, condition, chart=PAPER_CHART)
     witness = proven_witness(compiled, theta, xi, omega)
     if witness is not None:
         return result(Status.REFUTED, "delta-sat box whose midpoint is a proven counterexample", witness)

@@ -226,6 +226,15 @@ def trig_bounds(a: float, b: float) -> tuple[tuple[sp.Rational, sp.Rational], tu
     return (c_lo, c_hi), (s_lo, s_hi)
 
 
+def _enclose_constant(value: sp.Expr) -> tuple[sp.Rational, sp.Rational]:
+    """Exact rationals around a constant expression, from gebc's outward-rounded intervals."""
+    from ..evaluators import Program
+    from .. import intervals
+
+    (iv,) = Program([value], []).run(intervals, [])
+    return sp.Rational(float(iv.lo)), sp.Rational(float(iv.hi))
+
+
 # polynomial form for the standard dialect -------------------------------------------------------
 class _Polynomializer:
     def __init__(self, controller: str, condition: str):
@@ -248,9 +257,11 @@ class _Polynomializer:
             return e
         if e.is_Rational:
             return e
-        if e.is_Number or isinstance(e, sp.NumberSymbol):
-            self.offending.add(f"the constant {e}")
-            return e
+        if not e.free_symbols:
+            # a transcendental constant (cos(alpha) of a tilt or pointing barrier, pi): a fresh
+            # variable bounded by a rigorous enclosure. unsat then holds for the true value too;
+            # a model is a candidate only (backends re-check it rigorously)
+            return self._new("const_aux", e)
         if isinstance(e, (sp.Add, sp.Mul)):
             return e.func(*[self.walk(a) for a in e.args])
         if isinstance(e, sp.Pow):
@@ -327,6 +338,11 @@ def smt_query(conditions: Conditions, region, *, condition: str = "y2", dialect:
             if isinstance(meaning, sp.Abs):
                 extra.append(f"(assert (>= {sym.name} 0))")
                 extra.append(f"(assert (= {pr(sym**2)} {pr(meaning.args[0] ** 2)}))")
+            elif sym.name.startswith("const_aux"):
+                lo, hi = _enclose_constant(meaning)
+                extra.append(f"; {sym.name} = {meaning} (enclosed, rounded outward)")
+                extra.append(f"(assert (<= {pr(lo)} {sym.name}))")
+                extra.append(f"(assert (<= {sym.name} {pr(hi)}))")
             else:  # sqrt of a positive rational
                 extra.append(f"(assert (>= {sym.name} 0))")
                 extra.append(f"(assert (= {pr(sym**2)} {pr(meaning.args[0])}))")

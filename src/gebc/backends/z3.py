@@ -15,7 +15,7 @@ from fractions import Fraction
 import numpy as np
 
 from ..conditions import Conditions
-from ..prover import Region, Status, compile_condition
+from ..prover import PAPER_CHART, Region, Status, compile_condition
 from . import BackendResult, proven_witness
 from .smtlib import smt_query
 
@@ -91,7 +91,7 @@ def decide_z3(conditions: Conditions, region: Region, *, condition: str = "y2", 
     model = solver.model()
     theta, xi, omega = model_state(z3, model, region)
     raw["model"] = {"theta": theta, "xi": xi.tolist(), "omega": omega.tolist()}
-    witness = proven_witness(compile_condition(conditions, condition), theta, xi, omega)
+    witness = proven_witness(compile_condition(conditions, condition, chart=PAPER_CHART), theta, xi, omega)
     if witness is None:
         return result(Status.INCONCLUSIVE, "sat, but the model's state is not a proven counterexample in floating point")
     return result(Status.REFUTED, "sat: z3 model re-checked rigorously", witness)
