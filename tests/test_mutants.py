@@ -105,18 +105,15 @@ def generic_condition():
 def test_generic_initial_boxes_tile_the_whole_chart(generic_condition, omega_hi):
     """x_GenericCondition_initial_boxes 15 (a polar upper end taken from the azimuth) and 7 (the
     direction of Omega at |Omega| = 0 starting at polar 1): the first boxes must tile the chart
-    the certificate checker requires, [a, b] x [0, pi] x [-pi, pi] x [va, vb] x [0, pi] x [-pi, pi].
-
-    At |Omega| = 0 the prover's Omega-direction pieces end at float(pi), not at pi rounded up
-    (prover.py, ``w_dirs``; see benchmarks/mutation_report.md): harmless for the proof (Omega = 0
-    has no direction), but the checker's cover test wants PI_UP, so this case checks the cover up
-    to float(pi) there."""
+    the certificate checker requires, [a, b] x [0, pi] x [-pi, pi] x [va, vb] x [0, pi] x [-pi, pi]
+    (pi rounded up), at |Omega| = 0 too (the mutation run found the Omega direction ending at
+    float(pi) there: a gap for the checker, now closed)."""
     from gebc.certificate import PI_UP, check_cover
     from gebc.prover import Region
 
     region = Region(0.0, 0.1, 0.0, omega_hi)
     lo, hi = generic_condition.initial_boxes(region)
-    w_end = PI_UP if omega_hi > 0 else math.pi
+    w_end = PI_UP
     ok, why = check_cover(lo.tolist(), hi.tolist(), [0.0, 0.0, -PI_UP, 0.0, 0.0, -w_end], [0.1, PI_UP, PI_UP, omega_hi, w_end, w_end])
     assert ok, why
 

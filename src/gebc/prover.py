@@ -242,7 +242,7 @@ class GenericCondition(CompiledCondition):
 
     def initial_boxes(self, region: Region) -> tuple[np.ndarray, np.ndarray]:
         dirs = self.chart.pieces()
-        w_dirs = _direction_pieces() if region.omega_hi > 0 else [(0.0, math.pi, -math.pi, math.pi)]
+        w_dirs = _direction_pieces() if region.omega_hi > 0 else _direction_pieces(1, 1)  # Omega = 0: any direction, one box
         lo = [[region.theta_lo, d[0], d[2], region.omega_lo, e[0], e[2]] for d in dirs for e in w_dirs]
         hi = [[region.theta_hi, d[1], d[3], region.omega_hi, e[1], e[3]] for d in dirs for e in w_dirs]
         return np.array(lo), np.array(hi)
