@@ -1,8 +1,9 @@
 """Wall time, boxes and peak memory of whole envelopes (prints a table).
 
 Every example of ``examples/`` whose controllers are all attitude laws (not the filter and
-quadrotor examples), N = 40 slices, delta = 1e-3, both controllers, ``--jobs`` worker processes,
-in one or more modes:
+quadrotor examples), N = 40 slices, delta = 1e-3, every controller, ``--jobs`` worker processes,
+in one or more modes (examples with ``[[barriers]]``, e.g. the tilt limit, are sliced by level and
+run the direct algorithm only; several barriers give one envelope each, summed here):
 
 * ``early``  -- early clip (the default): a slice first proves only what the monotone clip keeps;
 * ``full``   -- ``clip_early=False``: every slice's own limit bracketed within delta;
@@ -71,9 +72,14 @@ def single(file: str, algorithm: str, mode: str, slices: int, delta: float, jobs
     settings = replace(sc.settings, **changes)
     load0 = os.getloadavg()[0]
     t = time.perf_counter()
-    res = compute_envelope(sc.system, sc.barrier, sc.controllers, settings, jobs=jobs, progress=False)
+    barriers = getattr(sc, "barriers", [sc.barrier])  # several [[barriers]]: one envelope each, on where the others hold
+    runs = [compute_envelope(sc.system, b, sc.controllers, settings, jobs=jobs, progress=False,
+                             **({"others": [o for o in barriers if o is not b]} if len(barriers) > 1 else {})) for b in barriers]
     wall = time.perf_counter() - t
     load1 = os.getloadavg()[0]
+    res = runs[0]
+    if len(runs) > 1:
+        res.envelopes = [replace_name(e, f"{e.name}@{r.barrier['name']}") for r in runs for e in r.envelopes]
     slices_all = [s for e in res.envelopes for s in e.slices]
     own, kids = peak_mb()
     return {
@@ -89,6 +95,19 @@ def single(file: str, algorithm: str, mode: str, slices: int, delta: float, jobs
         "values": {e.name: [float(s.value) for s in e.slices] for e in res.envelopes},
         "theta_hi_deg": [s.theta_hi * 57.29577951308232 for s in res.envelopes[0].slices],
     }
+
+
+def replace_name(envelope, name: str):
+    envelope.name = name
+    return envelope
+
+
+def is_paper_barrier(file: str) -> bool:
+    """Algorithm 1 slices the paper's barrier only ([barrier]); [[barriers]] examples run direct."""
+    import tomllib
+
+    with open(os.path.join(EXAMPLES, file), "rb") as f:
+        return "barrier" in tomllib.load(f)
 
 
 def measure(args: argparse.Namespace, file: str, algorithm: str, mode: str, slices: int, delta: float) -> dict:
@@ -159,7 +178,7 @@ def main() -> None:
     configs = []
     if not args.no_main:
         files = args.files.split(",") if args.files else attitude_examples()
-        configs += [(f, a, args.slices, args.delta) for f in files for a in args.algorithms.split(",")]
+        configs += [(f, a, args.slices, args.delta) for f in files for a in args.algorithms.split(",") if a == "direct" or is_paper_barrier(f)]
     if args.delta_table:
         configs += [c for c in (("paper-gains-reordered.toml", "direct", n, d) for n in (20, 40) for d in (1e-2, 1e-3, 1e-4)) if c not in configs]
     print(f"uptime: {subprocess.run(['uptime'], capture_output=True, text=True).stdout.strip()}; {os.cpu_count()} cores; --jobs {args.jobs}")

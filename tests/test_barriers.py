@@ -370,13 +370,11 @@ def test_general_custom_barrier_known_false():
 
 # ---- 5. the paper's barrier as a custom B(R) ------------------------------------------------------
 
-CAP_BUG = ("gebc.levels.maximum_bound stops once every box's bound is within tolerance of the best value seen at a box "
-           "CENTRE, and with a level filter it counts centres of straddling boxes that lie outside the slice: for the "
-           "paper's barrier as a custom B it encloses max |g| = max sin(theta) ~ 0.98 instead of sin(theta_hi) (0.39 / 0.54), "
-           "so the custom cap (1.59 / 0.80) is far below the built-in one (4.03 / 1.45) -- rigorous but not tight")
+# (a mutation-like regression: maximum_bound once counted centres outside the slice and, with no
+# centre inside, stopped at once -- sound caps 3x too low; the two tests below caught it)
 
 
-@pytest.mark.parametrize("n", [1, pytest.param(2, marks=pytest.mark.xfail(strict=True, reason=CAP_BUG)), 3])
+@pytest.mark.parametrize("n", [1, 2, 3])
 def test_paper_barrier_as_custom_gives_the_builtin_value(paper_as_custom, n):
     p = paper_as_custom
     s, ref = p["slices"][n - 1], p["brackets"][n - 1]
@@ -385,8 +383,7 @@ def test_paper_barrier_as_custom_gives_the_builtin_value(paper_as_custom, n):
     assert abs(s.v_lo - ref["v_lo"]) <= PAPER_DELTA * (1 + 1e-9), (s, ref)
 
 
-@pytest.mark.parametrize("n", [pytest.param(1, marks=pytest.mark.xfail(strict=True, reason=CAP_BUG)),
-                               pytest.param(2, marks=pytest.mark.xfail(strict=True, reason=CAP_BUG))])
+@pytest.mark.parametrize("n", [1, 2])
 def test_paper_barrier_as_custom_has_the_builtin_cap(paper_as_custom, n):
     p = paper_as_custom
     s, ref = p["slices"][n - 1], p["brackets"][n - 1]

@@ -96,7 +96,8 @@ class GeometricBarrier(GebcGains):
 
     def as_dict(self) -> dict:
         d = {"kind": self.kind, "name": self.label, "lambda1": self.lambda1, "lambda2": self.lambda2, "cap_mu1": self.cap_mu1,
-             "mu1": self.mu1, "mu2": self.mu2, "level_max": self.level_max, "expression": str(self.expression(R_SYMBOLS))}
+             "mu1": self.mu1, "mu2": self.mu2, "level_max": self.level_max, "expression": str(self.expression(R_SYMBOLS)),
+             "expression_decimal": str(sp.N(self.expression(R_SYMBOLS), 8))}
         d.update(self.parameters())
         from .levels import coordinate_label
 

@@ -377,9 +377,9 @@ def filtered(conditions: Conditions, compiled: CompiledCondition, others: Sequen
 
 # ---- the cap ----------------------------------------------------------------------------------------
 
-def _bisect_widest(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Both halves of every box, cut across its widest coordinate."""
-    axis = np.argmax(hi - lo, axis=1)
+def _bisect_widest(lo: np.ndarray, hi: np.ndarray, axis: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Both halves of every box, cut across ``axis`` (default: its widest coordinate)."""
+    axis = np.argmax(hi - lo, axis=1) if axis is None else axis
     rows = np.arange(len(lo))
     cut = 0.5 * (lo[rows, axis] + hi[rows, axis])
     a_hi, b_lo = hi.copy(), lo.copy()
@@ -388,11 +388,14 @@ def _bisect_widest(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return np.concatenate([lo, b_lo]), np.concatenate([a_hi, hi])
 
 
-def maximum_bound(expression: sp.Expr, lo: np.ndarray, hi: np.ndarray, *, skip=None, budget: int = 20_000, tolerance: float = 1e-3) -> float:
+def maximum_bound(expression: sp.Expr, lo: np.ndarray, hi: np.ndarray, *, skip=None, inside=None, axis=None, budget: int = 20_000, tolerance: float = 1e-3) -> float:
     """A rigorous upper bound of ``max expression`` over chart boxes (first three coordinates
     ``_T, _P, _A``), by branch and bound until it is within ``tolerance`` (relative) of a value
     seen at a box centre, or the budget is spent. ``skip(lo, hi)``: boxes known to lie outside
-    the set (dropped)."""
+    the set (dropped); ``inside(points)``: centres proven in the set (only their values count as
+    seen: a centre outside it, in a box that straddles the set's edge, would stop the search
+    early at a value the set does not reach -- still an upper bound, but a loose one);
+    ``axis(lo, hi)``: the coordinate to bisect per box (default the widest)."""
     from .prover import mean_value
 
     program = Program([-sp.sympify(expression)], (_T, _P, _A))
@@ -411,14 +414,17 @@ def maximum_bound(expression: sp.Expr, lo: np.ndarray, hi: np.ndarray, *, skip=N
         if skip is not None:
             out = skip(lo, hi)
             upper, seen = np.where(out, -np.inf, upper), np.where(out, -np.inf, seen)
+        if inside is not None:
+            seen = np.where(inside(mid), seen, -np.inf)
         best = max(best, float(np.max(seen, initial=-np.inf)))
-        open_ = upper > best + tolerance * max(abs(best), 1e-12)
+        open_ = upper > (best + tolerance * max(abs(best), 1e-12) if math.isfinite(best) else -math.inf)
         settled = max(settled, float(np.max(np.where(open_, -np.inf, upper), initial=-np.inf)))
         if not open_.any():
             return max(settled, best)
         if spent >= budget:
             return max(settled, float(np.max(upper[open_])))
-        lo, hi = _bisect_widest(lo[open_], hi[open_])
+        lo, hi = lo[open_], hi[open_]
+        lo, hi = _bisect_widest(lo, hi, None if axis is None else axis(lo, hi))
     return settled
 
 
@@ -434,7 +440,15 @@ def gradient_norm_bound(conditions: Conditions, compiled: CompiledCondition, box
     _, g_R, _ = conditions.barrier_calculus
     R = sp.Matrix(compiled.chart.rotation(_T, _P, _A, sp.sin, sp.cos))
     g = g_R.subs({R_SYMBOLS[i, j]: R[i, j] for i in range(3) for j in range(3)}, simultaneous=True)
-    top = maximum_bound(sum((gi**2 for gi in g), sp.Integer(0)), boxes[0], boxes[1], skip=_skip_outside(compiled), **kw)
+    inside = axis = None
+    if isinstance(compiled, LevelFilter):
+        inside = compiled.inside
+
+        def axis(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+            """Straddling boxes are cut where the constraints change most (the set's edge), others across their widest side."""
+            _, straddle, smear = compiled._classify(lo, hi)
+            return np.where(straddle, np.argmax(smear[:, :3], axis=1), np.argmax(hi - lo, axis=1))
+    top = maximum_bound(sum((gi**2 for gi in g), sp.Integer(0)), boxes[0], boxes[1], skip=_skip_outside(compiled), inside=inside, axis=axis, **kw)
     return float((intervals.sqrt(Interval(max(top, 0.0)))).hi) if math.isfinite(top) else 0.0
 
 

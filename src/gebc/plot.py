@@ -34,7 +34,9 @@ def plot_envelopes(result: Any, *, path: str | os.PathLike | None = None, ax: An
         ax.fill_between(x, 0, y, color=COLORS[k % len(COLORS)], alpha=0.18, linewidth=0)
         curves.append((x, y))
     for k, (env, (x, y)) in enumerate(zip(result.envelopes, curves)):  # lines over all fills, distinct dashes where they coincide
-        ax.plot(x, y, color=COLORS[k % len(COLORS)], linewidth=1.8, linestyle=LINESTYLES[k % len(LINESTYLES)], label=f"{env.name} ({env.output})")
+        jumps = any(getattr(s, "discontinuous", None) for s in env.slices)
+        ax.plot(x, y, color=COLORS[k % len(COLORS)], linewidth=1.8, linestyle=LINESTYLES[k % len(LINESTYLES)],
+                label=f"{env.name} ({env.output})" + (": law may be discontinuous here (atan2 cut)" if jumps else ""))
     for k, env in enumerate(result.envelopes):  # certified invariant sets (gebc envelope --invariant) inside the staircases
         inv = getattr(result, "invariant", {}).get(env.name)
         if inv and inv.get("verified"):

@@ -145,7 +145,7 @@ class EnvelopeResult:
         column = f"{label} (deg)" if degrees else label
         width = max(12, len(column))
         head = f"{column:>{width}} " + " ".join(f"{name:>12}" for name in names) + f" {'cap':>10}"
-        lines = ([f"barrier: {self.barrier['kind']} '{self.barrier['name']}', B = {self.barrier['expression']}"
+        lines = ([f"barrier: {self.barrier['kind']} '{self.barrier['name']}', B = {self.barrier.get('expression_decimal', self.barrier['expression'])}"
                   + (f"; restricted to where {', '.join(o['name'] for o in self.barrier['others'])} {'hold' if len(self.barrier['others']) > 1 else 'holds'}" if self.barrier.get("others") else "")]
                  if "kind" in self.barrier else [])
         lines += [head, "-" * len(head)]
