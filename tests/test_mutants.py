@@ -152,3 +152,47 @@ def test_uncertainty_kinds_and_closed_form_worst_cases():
     assert float(Uncertainty.vector((1.0, 2.0, 3.0)).worst_case(s, xi)) == pytest.approx(-0.5 * (-0.6 + 2.4), rel=1e-12)
     assert Uncertainty.none().worst_case(s, xi) == 0
     assert (Uncertainty.none().kind, Uncertainty.none().values) == ("none", ())
+
+
+# --- certificate.py: the checker's own arithmetic (mutation run at b164868, seed 1) -------------
+@pytest.mark.parametrize("margin, passes", [(1e-3, True), (-1e-3, False)])
+def test_checker_dual_bound_is_the_exact_trust_region_formula(margin, passes):
+    """x__quadratic_test 58 (a sign flipped in g^T adj(N) g) and 65 (``+ q / (4 det)``): the
+    checker's bound ``mu Vb^2 + c0 - g^T (M - mu I)^-1 g / 4`` against numpy's, on a leaf whose
+    margin is +-1e-3 around it (the fast tests only ever met certificates far from their edge)."""
+    from flint import arb
+
+    from gebc.certificate import _quadratic_test
+
+    M = np.array([[2.0, 0.7, -0.9], [0.7, 1.5, 0.4], [-0.9, 0.4, 3.0]])
+    g = np.array([1.3, -0.8, 2.1])
+    mu, vb2 = -0.75, 0.64
+    F = mu * vb2 - g @ np.linalg.solve(M - mu * np.eye(3), g) / 4  # without c0
+    c0 = -F + margin
+    consts = [M[0, 0], M[0, 1], M[0, 2], M[1, 1], M[1, 2], M[2, 2], *g, c0]
+
+    def coef(values):  # constants, written so that forward-mode duals flow through
+        return [values[0] * 0 + arb(float(c)) for c in consts]
+
+    test = _quadratic_test(coef, mu, arb(vb2))
+    why, _ = test([0.1, 0.2, 0.3], [0.1, 0.2, 0.3])
+    assert (why is None) is passes, why
+
+
+def test_affine_identity_checks_c0_and_the_gradient_norm():
+    """x__affine_identity 5 (``sp.diff(expression, None)``): the affine mode's identity check on
+    its own -- right decomposition accepted, an edited c0 or g2, or a quadratic term, refused."""
+    import sympy as sp
+
+    from gebc.certificate import _affine_identity
+
+    t = sp.Symbol("theta", real=True)
+    w = sp.symbols("w1:4", real=True)
+    g = [sp.sin(t), 2 * sp.cos(t), sp.Rational(1, 3)]
+    c0 = 1 - sp.cos(t)
+    expr = sum(gi * wi for gi, wi in zip(g, w)) + c0
+    g2 = sum(gi**2 for gi in g)
+    assert _affine_identity(expr, w, c0, g2) is None
+    assert "c0" in _affine_identity(expr, w, c0 + sp.Rational(1, 100), g2)
+    assert "g2" in _affine_identity(expr, w, c0, g2 + sp.Rational(1, 100))
+    assert "not affine" in _affine_identity(expr + w[0] * w[1], w, c0, g2)
