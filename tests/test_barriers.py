@@ -558,3 +558,20 @@ def test_flag_reaches_the_slice_result():
     compiled = filtered(cond, compile_condition(cond, "y2"), [])
     result = decide_slice(cond, compiled, EnvelopeSettings(slices=4, delta=0.2, max_boxes=2_000), 1)
     assert result.discontinuous is True and result.level_lo is not None
+
+
+def test_an_empty_intersection_is_refused_before_any_work():
+    """Keep the camera within 17 deg of x and at least 29 deg away from x: no attitude does both
+    (proven by interval enclosures); an overlapping pair goes on."""
+    from gebc.envelope import EnvelopeSettings, compute_envelope
+    from gebc.errors import InputError as Err
+    from gebc.levels import check_intersection
+
+    keep_in = Pointing([1, 0, 0], [1, 0, 0], 0.3, 20.0, 12.0, name="camera")
+    keep_out = KeepOut([1, 0, 0], [1, 0, 0], 0.5, 20.0, 12.0, name="glare")
+    system = AttitudeSystem([0.000906, 0.001242, 0.002054])
+    with pytest.raises(Err) as err:
+        compute_envelope(system, keep_in, [GeometricPD(0.003, 0.02, J=[0.000906, 0.001242, 0.002054])], EnvelopeSettings(slices=2, delta=0.2),
+                         progress=False, others=[keep_out])
+    assert err.value.field == "barriers" and "do not intersect" in str(err.value)
+    check_intersection([keep_in, KeepOut([0, 0, 1], [0, 1, 0], 0.5, 20.0, 12.0)])  # overlapping: no error

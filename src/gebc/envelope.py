@@ -475,6 +475,10 @@ def compute_envelope(
             raise InputError("algorithm.name", f"Algorithm 1 slices the paper's barrier by theta only, not a {barrier.kind} barrier", "use name = 'direct'")
         if settings.theta_max is not None:
             raise InputError("algorithm.theta_max", "applies to the paper's barrier only", "a barrier family is sliced by its level down to 0")
+        if others:
+            from .levels import check_intersection
+
+            check_intersection([barrier, *others])
     described = [barrier.D, barrier.lambda1, barrier.lambda2, barrier.cap_mu1] if paper_barrier else {"barrier": barrier.as_dict(), "others": [b.as_dict() for b in others]}
     fingerprint = json.dumps({"scenario": scenario, "settings": settings.as_dict(), "controllers": [(c.name, c.output, c.parameters) for c in controllers],
                               "system": [system.J, system.uncertainty.kind, system.uncertainty.values],

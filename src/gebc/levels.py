@@ -215,7 +215,7 @@ def level_slices(barrier: GeometricBarrier, slices: int, boundary_margin: float 
 def coordinate_label(barrier: GeometricBarrier) -> tuple[str, bool]:
     """(what the slices' coordinate is, whether it is an angle shown in degrees)."""
     if isinstance(barrier, KeepOut):
-        return "angle from -v, opposite the keep-out direction", True
+        return "angle to -v", True
     if barrier.angle_label is not None:
         return barrier.angle_label, True
     return "level_max - B(R)", False
@@ -524,3 +524,35 @@ def slice_setup(conditions: Conditions, compiled: CompiledCondition, settings, i
     jump = discontinuities(conditions, compiled, (lo, hi))
     return {"coordinate_lo": s.coordinate_lo, "coordinate_hi": s.coordinate_hi, "cap": cap, "holds": s.level_lo >= 0, "compiled": compiled, "boxes": (lo, hi),
             "extra": {"level_lo": s.level_lo, "level_hi": s.level_hi, "discontinuous": jump}}
+
+
+def check_intersection(barriers: Sequence[object], *, budget: int = 200_000) -> None:
+    """Refuse an empty intersection of several barriers' safe sets {B_i >= 0}: boxes of the full
+    chart are dropped where some B_i is proven negative and split otherwise, until a box centre
+    satisfies every B_i > 0 (float: the set has interior, go on) or no box is left (the
+    intersection is proven empty: an :class:`InputError`). Undecided within the budget: go on
+    (each slice then finds its own covering empty)."""
+    chart = FullChart()
+    constraints = Constraints(chart, list(barriers))
+    pieces = _direction_pieces()
+    t = np.linspace(0.0, PI_UP, 9)
+    lo = np.array([[t[k], p[0], p[2]] for k in range(8) for p in pieces])
+    hi = np.array([[t[k + 1], p[1], p[3]] for k in range(8) for p in pieces])
+    spent = 0
+    while len(lo) and spent < budget:
+        spent += len(lo)
+        encs, _ = constraints.over_boxes(lo, hi)
+        keep = np.ones(len(lo), bool)
+        for e in encs:
+            keep &= e.hi >= 0
+        mid = 0.5 * (lo + hi)
+        inside = np.ones(len(lo), bool)
+        for e in constraints.at_points(mid):
+            inside &= e.lo > 0
+        if (inside & keep).any():
+            return
+        lo, hi = _bisect_widest(lo[keep], hi[keep])
+    if not len(lo):
+        names = [getattr(b, "label", "attitude_cone") for b in barriers]
+        raise InputError("barriers", f"the safe sets of {names} do not intersect: no attitude satisfies every B >= 0 (proven by interval enclosures)",
+                         "relax an angle (alpha, beta) or change an axis or direction")
