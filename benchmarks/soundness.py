@@ -10,11 +10,20 @@ the boundary (|Omega| up to within +-3 % of where the condition starts to fail, 
 oracle itself). See tests/soundness_oracle.py for the oracle.
 
     python benchmarks/soundness.py --regions 1000 [--per-model 20] [--jobs 2] [--seed 0]
+
+A campaign larger than one sitting runs in pieces: model ``i`` is drawn from ``(seed, i)`` alone,
+so ``--first-model K`` starts a piece at model K, ``--save FILE`` appends every finished model as a
+JSON line (a rerun with the same file skips the models already in it: an interrupted piece loses
+nothing), and ``--report FILE`` prints the table of everything saved there so far.
+
+    python benchmarks/soundness.py --regions 10000 --first-model 500 --save soundness-seed1.jsonl --seed 1
+    python benchmarks/soundness.py --report soundness-seed1.jsonl
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import multiprocessing
 import os
 import sys
@@ -63,37 +72,19 @@ def run_model(index: int) -> dict:
             "prove": prove_seconds, "check": check_seconds}
 
 
-def main() -> None:
-    global _ARGS
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--regions", type=int, default=1000, help="regions to try in all")
-    ap.add_argument("--per-model", type=int, default=20, help="regions per random model (compiling a model takes seconds)")
-    ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--max-boxes", type=int, default=40_000, help="prover budget per region")
-    ap.add_argument("--time-limit", type=float, default=2.0, help="prover time limit per region (s)")
-    ap.add_argument("--samples", type=int, default=20_000, help="oracle samples per Verified region (then local minimisation)")
-    _ARGS = args = ap.parse_args()
-    models = -(-args.regions // args.per_model)
-    start = time.perf_counter()
+def report(results: list[dict], header: str) -> None:
+    """The campaign's table over per-model results (fresh or saved)."""
     total: Counter = Counter()
     by_kind: dict[str, Counter] = {}
     problems: list[str] = []
-    seconds = Counter()
-    ctx = multiprocessing.get_context("fork")
-    with ctx.Pool(args.jobs) as pool:
-        for i, res in enumerate(pool.imap_unordered(run_model, range(models)), 1):
-            total.update(res["counts"])
-            by_kind.setdefault(res["kind"], Counter()).update(res["counts"])
-            problems += res["problems"]
-            seconds.update({k: res[k] for k in ("compile", "prove", "check")})
-            tried = total["Verified"] + total["Refuted"] + total["Inconclusive"]
-            print(f"\r{i}/{models} models, {tried} regions, {total['false Verified']} false Verified", end="", file=sys.stderr, flush=True)
-    print(file=sys.stderr)
-    wall = time.perf_counter() - start
+    seconds: Counter = Counter()
+    for res in results:
+        total.update(res["counts"])
+        by_kind.setdefault(res["kind"], Counter()).update(res["counts"])
+        problems += res["problems"]
+        seconds.update({k: res[k] for k in ("compile", "prove", "check")})
     tried = total["Verified"] + total["Refuted"] + total["Inconclusive"]
-    print(f"soundness campaign: seed {args.seed}, {models} random models, {tried} regions "
-          f"({total['random']} random, {total['near']} near the boundary), {wall:.0f} s wall on {args.jobs} processes")
+    print(f"soundness campaign: {header}, {len(results)} random models, {tried} regions ({total['random']} random, {total['near']} near the boundary)")
     print(f"  CPU: compiling models {seconds['compile']:.0f} s, proving {seconds['prove']:.0f} s, oracle {seconds['check']:.0f} s")
     print(f"{'':34} {'tried':>7} {'Verified':>9} {'Refuted':>8} {'Inconcl.':>8} {'false Verified':>15} {'unproven Refuted':>17}")
 
@@ -115,6 +106,59 @@ def main() -> None:
             print("  " + p)
     else:
         print("no false Verified, no unproven Refuted")
+
+
+def load_saved(path: str) -> dict[tuple, dict]:
+    """Saved per-model results by (seed, per-model, index)."""
+    out = {}
+    if path and os.path.exists(path):
+        with open(path) as f:
+            for line in f:
+                if line.strip():
+                    r = json.loads(line)
+                    r["counts"] = Counter(r["counts"])
+                    out[(r["seed"], r["per_model"], r["index"])] = r
+    return out
+
+
+def main() -> None:
+    global _ARGS
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--regions", type=int, default=1000, help="regions to try in all (in this piece)")
+    ap.add_argument("--per-model", type=int, default=20, help="regions per random model (compiling a model takes seconds)")
+    ap.add_argument("--first-model", type=int, default=0, help="index of this piece's first model (pieces of one campaign: same seed)")
+    ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--max-boxes", type=int, default=40_000, help="prover budget per region")
+    ap.add_argument("--time-limit", type=float, default=2.0, help="prover time limit per region (s)")
+    ap.add_argument("--samples", type=int, default=20_000, help="oracle samples per Verified region (then local minimisation)")
+    ap.add_argument("--save", help="append each finished model's results to this JSON-lines file (and skip those already in it)")
+    ap.add_argument("--report", help="only print the table of the results saved in this file")
+    _ARGS = args = ap.parse_args()
+    if args.report:
+        saved = sorted(load_saved(args.report).values(), key=lambda r: (r["seed"], r["index"]))
+        seeds = sorted({r["seed"] for r in saved})
+        report(saved, f"saved in {args.report}, seed {', '.join(map(str, seeds))}, models {min(r['index'] for r in saved)}..{max(r['index'] for r in saved)}"
+               f", {sum(r['wall'] for r in saved if 'wall' in r) / 3600:.1f} process-hours")
+        return
+    models = -(-args.regions // args.per_model)
+    saved = load_saved(args.save)
+    todo = [i for i in range(args.first_model, args.first_model + models) if (args.seed, args.per_model, i) not in saved]
+    results = [saved[(args.seed, args.per_model, i)] for i in range(args.first_model, args.first_model + models) if (args.seed, args.per_model, i) in saved]
+    start = time.perf_counter()
+    ctx = multiprocessing.get_context("fork")
+    with ctx.Pool(args.jobs) as pool:
+        for i, res in enumerate(pool.imap_unordered(run_model, todo), 1):
+            res.update(seed=args.seed, per_model=args.per_model, wall=res["compile"] + res["prove"] + res["check"])
+            results.append(res)
+            if args.save:
+                with open(args.save, "a") as f:
+                    f.write(json.dumps(res) + "\n")
+            print(f"\r{i}/{len(todo)} models, {sum(r['counts']['false Verified'] for r in results)} false Verified", end="", file=sys.stderr, flush=True)
+    print(file=sys.stderr)
+    wall = time.perf_counter() - start
+    report(results, f"seed {args.seed}, models {args.first_model}..{args.first_model + models - 1}, {wall:.0f} s wall on {args.jobs} processes"
+           + (f" ({len(results) - len(todo)} models read from {args.save})" if len(results) > len(todo) else ""))
 
 
 if __name__ == "__main__":
