@@ -254,12 +254,13 @@ def cone_slices():
 PAPER_DELTA = 0.05
 
 
-@pytest.fixture(scope="module")
-def paper_as_custom():
+@pytest.fixture(scope="module", params=["paper-gains-reordered.toml", "paper-acceleration.toml"])
+def paper_as_custom(request):
     """The paper's scenario with its barrier written as a custom B(R): the custom envelope's
     slices (level filter, uniform in level; full brackets), and the built-in barrier's bracket
-    over the theta range each level range stands for, theta = acos(b + 1 - D)."""
-    scenario = load_scenario(os.path.join(EXAMPLES, "paper-gains-reordered.toml"))
+    over the theta range each level range stands for, theta = acos(b + 1 - D). Both readings
+    of the paper that match its Fig. 1 (gains reordered, acceleration output)."""
+    scenario = load_scenario(os.path.join(EXAMPLES, request.param))
     builtin, ctrl = scenario.barrier, scenario.controllers[0]
     custom = CustomBarrier.from_function(lambda R: exact(builtin.D) - 1 + (R[0, 0] + R[1, 1] + R[2, 2] - 1) / 2,
                                          lambda1=builtin.lambda1, lambda2=builtin.lambda2, level_max=builtin.D)
