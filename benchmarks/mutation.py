@@ -129,8 +129,11 @@ def _configure(tree: Path, module: str, timeout: float) -> None:
         "use_git_change_detection = false",
         "",
     ])
-    with open(tree / "pyproject.toml", "a") as f:
-        f.write(table)
+    text = (tree / "pyproject.toml").read_text()
+    # the suite's own addopts run pytest-xdist workers; mutmut runs the tests in its own forked
+    # children, so the scratch copy runs them in-process (plain -q)
+    text = re.sub(r'^addopts = .*$', 'addopts = "-q"', text, flags=re.M)
+    (tree / "pyproject.toml").write_text(text + table)
 
 
 def _mutmut(tree: Path, args: list[str], jobs: int, log: Path) -> int:
