@@ -50,7 +50,7 @@ def run_model(index: int) -> dict:
     counts: Counter = Counter()
     problems: list[str] = []
     prove_seconds = check_seconds = 0.0
-    n = min(args.per_model, args.regions - index * args.per_model)
+    n = min(args.per_model, args.regions - (index - args.first_model) * args.per_model)
     for k in range(n):
         region = near_boundary_region(oracle, draw, rng) if k % 2 else random_region(draw)
         t = time.perf_counter()
