@@ -196,3 +196,62 @@ def test_affine_identity_checks_c0_and_the_gradient_norm():
     assert "c0" in _affine_identity(expr, w, c0 + sp.Rational(1, 100), g2)
     assert "g2" in _affine_identity(expr, w, c0, g2 + sp.Rational(1, 100))
     assert "not affine" in _affine_identity(expr + w[0] * w[1], w, c0, g2)
+
+
+# --- prover.py, run E (seed 2): the local search and the shell's probes ---------------------------
+def test_local_search_returns_the_best_proven_witness(generic_condition):
+    """x__local_search 57 and 67 (``enc.hi[1]`` / ``enc.lo[1]`` of a one-point enclosure) and
+    x_prove 236 (the search called without its condition): several starts near a violation of
+    the generic (non-quadratic) condition; the best one comes back with its own enclosure."""
+    from gebc.prover import Region, _local_search
+
+    region = Region(0.0, 0.05, 0.0, 6.0)  # false far out: the custom law lets |Omega| = 6 violate y2
+    rng = np.random.default_rng(11)
+    starts = np.column_stack([rng.uniform(0, 0.05, 6), rng.uniform(0, math.pi, 6), rng.uniform(-math.pi, math.pi, 6),
+                              np.full(6, 5.5), rng.uniform(0, math.pi, 6), rng.uniform(-math.pi, math.pi, 6)])
+    assert np.sum(generic_condition.values(starts) < 0) >= 2  # more than one start succeeds
+    w = _local_search(generic_condition, starts, region)
+    assert w is not None and w.value[0] <= w.value[1] < 0
+    enc = generic_condition.enclose_points(np.array([w.coordinates]))
+    assert (enc.lo[0], enc.hi[0]) == w.value
+    values = generic_condition.values(starts)
+    assert w.value[1] <= values.min() + 1e-9  # at least as bad as the best start
+
+
+def test_generic_prove_refutes_through_its_local_search(generic_condition):
+    from gebc.prover import Region, prove
+
+    # |Omega| <= 3: the first batch's probes all hold, so the search over its most suspicious
+    # probes (run when the budget ends) is what refutes it
+    proof = prove(generic_condition.conditions, Region(0.0, 0.05, 0.0, 3.0), 1e-3, compiled=generic_condition, max_boxes=1024)
+    assert proof.refuted and proof.message == "counterexample found by local search"
+    assert proof.witness.value[1] < 0 and proof.witness.omega_norm <= 3.0
+
+
+def test_quadratic_probes_stay_inside_the_shell():
+    """Refuted witnesses of shell regions lie in the shell (x_QuadraticCondition_bound 127, the
+    push back into the shell after the probe's 1e-13 shrink, is NOT reached here: it needs a
+    minimiser inside |Omega| < omega_lo, which these conditions do not have; see
+    benchmarks/mutation_report.md)."""
+    from helpers import PAPER_J, paper_barrier
+
+    from gebc.conditions import Conditions
+    from gebc.controllers import paper_controller
+    from gebc.model import AttitudeSystem
+    from gebc.prover import Region, prove
+
+    cond = Conditions(AttitudeSystem(PAPER_J), paper_controller("K1", reading="reordered"), paper_barrier())
+    for va in (2.0, 2.2, 3.0):
+        proof = prove(cond, Region(0.0, 0.05, va, va + 0.5), 1e-6, max_boxes=20_000)
+        assert proof.refuted
+        assert proof.witness.omega_norm >= va * (1 - 1e-15), (va, proof.witness.omega_norm)
+
+
+def test_region_errors_name_the_bound():
+    """x_Region__post_init__ 17 (the field of a NaN |Omega| bound)."""
+    from gebc.errors import InputError
+    from gebc.prover import Region
+
+    with pytest.raises(InputError) as err:
+        Region(0.0, 0.1, float("nan"), 1.0)
+    assert err.value.field == "region.omega[0]"
