@@ -56,7 +56,7 @@ def peak_mb() -> tuple[float, float]:
     return own / 1024.0, kids / 1024.0
 
 
-def single(file: str, algorithm: str, mode: str, slices: int, delta: float, jobs: int) -> dict:
+def single(file: str, algorithm: str, mode: str, slices: int, delta: float, jobs: int, group: int | None = None) -> dict:
     """One envelope in this process; returns the figures as a dict."""
     import gebc
     from gebc.config import load_scenario
@@ -69,6 +69,10 @@ def single(file: str, algorithm: str, mode: str, slices: int, delta: float, jobs
         if not has_mode:
             raise SystemExit(f"{gebc.__file__}: this gebc has no clip_early; use mode 'before'")
         changes["clip_early"] = mode == "early"
+    if group is not None:
+        if "group" not in {f.name for f in fields(EnvelopeSettings)}:
+            raise SystemExit(f"{gebc.__file__}: this gebc has no group setting")
+        changes["group"] = group
     settings = replace(sc.settings, **changes)
     load0 = os.getloadavg()[0]
     t = time.perf_counter()
@@ -83,7 +87,7 @@ def single(file: str, algorithm: str, mode: str, slices: int, delta: float, jobs
     slices_all = [s for e in res.envelopes for s in e.slices]
     own, kids = peak_mb()
     return {
-        "file": file, "algorithm": algorithm, "mode": mode, "slices": slices, "delta": delta, "jobs": jobs,
+        "file": file, "algorithm": algorithm, "mode": mode, "slices": slices, "delta": delta, "jobs": jobs, "group": group,
         "gebc": os.path.dirname(gebc.__file__), "wall": wall, "load": [load0, load1],
         "boxes": sum(s.boxes for s in slices_all),
         "clipped_boxes": sum(s.boxes for s in slices_all if s.v_lo > s.value or s.limit == "clip"),
@@ -117,7 +121,7 @@ def measure(args: argparse.Namespace, file: str, algorithm: str, mode: str, slic
         examples = os.path.join(args.before, "..", "examples")  # the scenario files of that version, if it has them
         if os.path.isdir(examples):
             env["GEBC_BENCH_EXAMPLES"] = examples
-    cmd = [sys.executable, os.path.abspath(__file__), "--single", json.dumps([file, algorithm, mode, slices, delta, args.jobs])]
+    cmd = [sys.executable, os.path.abspath(__file__), "--single", json.dumps([file, algorithm, mode, slices, delta, args.jobs, args.group])]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True)
     if out.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed:\n{out.stderr}")
@@ -149,7 +153,8 @@ HEAD = (f"{'scenario':28} {'alg':6} {'N':>3} {'delta':>7} {'mode':6} {'wall s':>
 
 
 def row(r: dict) -> str:
-    return (f"{r['file']:28} {r['algorithm']:6} {r['slices']:3d} {r['delta']:7.0e} {r['mode']:6} {r['wall']:7.2f} "
+    mode = r["mode"] + (f"/g{r['group']}" if r.get("group") else "")
+    return (f"{r['file']:28} {r['algorithm']:6} {r['slices']:3d} {r['delta']:7.0e} {mode:6} {r['wall']:7.2f} "
             f"{r['load'][0]:4.2f}/{r['load'][1]:4.2f} {r['boxes']:9d} {r['clipped_boxes']:9d} {r['peak_mb']:7.0f} "
             f"{r['max_bracket']:11.2e} {docs_difference(r):>20}  {picks(r)}")
 
@@ -167,6 +172,7 @@ def main() -> None:
     ap.add_argument("--delta-table", action="store_true", help="also: gains reordered at N = 20, 40 and delta = 1e-2, 1e-3, 1e-4")
     ap.add_argument("--no-main", action="store_true", help="only the delta table")
     ap.add_argument("--save", help="append every measurement as a JSON line to this file")
+    ap.add_argument("--group", type=int, help="slices decided together per task (EnvelopeSettings.group; default: gebc's)")
     ap.add_argument("--single", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.single:

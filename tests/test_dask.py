@@ -19,6 +19,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
@@ -112,14 +113,27 @@ def test_resume_across_backends(dask_cluster, reference, tmp_path):
     for f in files[1:4]:  # slices 2-4 left to the cluster
         f.unlink()
     resumed = envelope(out_dir=out, scheduler=dask_cluster.address)
-    assert rows(resumed) == rows(local)
+    # slices 2-4 are decided again as a smaller group than the local run's (EnvelopeSettings.group):
+    # their brackets may end elsewhere within delta; the kept ones are read back unchanged
+    within_delta(resumed, local)
+    assert [r for r in rows(resumed) if r["index"] in (1, 5, 6)] == [r for r in rows(local) if r["index"] in (1, 5, 6)]
     seconds = {s.index: s.seconds for s in local["K1"].slices}
     assert [s.index for s in resumed["K1"].slices if s.seconds == seconds[s.index]] == [1, 5, 6]  # read back, not decided again
     assert len(list((out / "slices").glob("*.json"))) == SETTINGS.slices
     # and back: slices the cluster wrote, finished locally
     for f in sorted((out / "slices").glob("*.json"))[3:]:
         f.unlink()
-    assert rows(envelope(out_dir=out, jobs=1)) == rows(local)
+    back = envelope(out_dir=out, jobs=1)
+    within_delta(back, local)
+    assert rows(back)[:3] == rows(resumed)[:3]
+
+
+def within_delta(a: EnvelopeResult, b: EnvelopeResult, name: str = "K1") -> None:
+    """Values within delta, and no proven value above the other run's counterexample."""
+    assert np.all(np.abs(a[name].values - b[name].values) <= SETTINGS.delta + 1e-12)
+    for x, y in zip(a[name].slices, b[name].slices):
+        assert y.v_hi is None or x.v_lo <= y.v_hi
+        assert x.v_hi is None or y.v_lo <= x.v_hi
 
 
 def test_cli_on_scheduler(dask_cluster, reference, tmp_path):

@@ -35,7 +35,9 @@ EXAMPLES = os.path.join(os.path.dirname(__file__), "..", "examples")
 
 @pytest.fixture(scope="module")
 def small_runs():
-    settings = EnvelopeSettings(slices=3, delta=0.03, theta_max=0.45)
+    # one slice per task: the per-slice early clip, whose targets come from finished predecessors
+    # (slices decided together, EnvelopeSettings.group, are compared in test_grouped_slices_*)
+    settings = EnvelopeSettings(slices=3, delta=0.03, theta_max=0.45, group=1)
     direct = compute_envelope(SYSTEM, BARRIER, [K1, K2A], settings, progress=False)
     paper = compute_envelope(SYSTEM, BARRIER, [K1, K2A], replace(settings, algorithm="paper"), progress=False)
     return settings, direct, paper
@@ -152,6 +154,25 @@ def test_early_clip_equals_full_brackets_after_the_clip(small_runs, full_run):
     assert direct["K1"].boxes < full_run["K1"].boxes
 
 
+def test_grouped_slices_agree_with_one_by_one(small_runs, full_run):
+    """Slices decided together (one shared batch per step, targets tightened as earlier slices
+    of the group finish) give the same envelope within delta, never contradict a proven value
+    or counterexample of the other runs, and every clip slice proved its target."""
+    settings, single, _ = small_runs
+    grouped = compute_envelope(SYSTEM, BARRIER, [K1, K2A], replace(settings, group=3), progress=False)
+    for name in ("K1", "K2acc"):
+        g, s1, sf = grouped[name], single[name], full_run[name]
+        assert np.all(np.abs(g.values - sf.values) <= settings.delta + 1e-12), (name, g.values, sf.values)
+        assert np.all(np.abs(g.values - s1.values) <= settings.delta + 1e-12)
+        for sg, other in [(a, b) for a in g.slices for b in (s1.slices + sf.slices) if a.index == b.index]:
+            assert other.v_hi is None or sg.v_lo <= other.v_hi
+            assert sg.v_hi is None or other.v_lo <= sg.v_hi
+        for sg in g.slices:
+            if sg.limit == "clip":
+                assert sg.target is not None and sg.v_lo == sg.target
+    assert any(sg.target is not None for sg in grouped["K1"].slices)  # targets were tightened inside the group
+
+
 def test_clipped_slices_are_proven(small_runs):
     # re-prove, with prove() rather than the bracket, every region a slice decided by the clip claims
     _, direct, paper = small_runs
@@ -234,10 +255,23 @@ def test_resume_after_kill_gives_identical_result(tmp_path):
     stamps = {p: (out / "slices" / p).stat().st_mtime_ns for p in finished}
     subprocess.run(cmd + ["--out", str(out)], check=True, capture_output=True)
     assert all((out / "slices" / p).stat().st_mtime_ns == t for p, t in stamps.items()), "finished slices were recomputed"
-    ref = json.loads((tmp_path / "ref" / "envelope.json").read_text())
-    got = json.loads((out / "envelope.json").read_text())
-    key = lambda d: [[(s["index"], s["v_lo"], s["v_hi"], s["value"]) for s in c["slices"]] for c in d["controllers"]]
-    assert key(got) == key(ref)
+    # every finished slice kept as it was; the slices of interrupted groups decided again, their
+    # groups now smaller: within delta of the uninterrupted run, never contradicting it
+    ref, got = EnvelopeResult.load(tmp_path / "ref" / "envelope.json"), EnvelopeResult.load(out / "envelope.json")
+    for a, b in zip(got.envelopes, ref.envelopes):
+        _agree_within_delta(a, b, 5e-3)
+    for p in finished:
+        kept = json.loads((out / "slices" / p).read_text())
+        name = kept.pop("controller")
+        assert next(s for s in got[name].slices if s.index == kept["index"]).v_lo == kept["v_lo"]
+
+
+def _agree_within_delta(a, b, delta: float) -> None:
+    """Two envelopes of one controller: values within delta, proven values below the other's counterexamples."""
+    assert np.all(np.abs(a.values - b.values) <= delta + 1e-12), (a.values, b.values)
+    for x, y in zip(a.slices, b.slices):
+        assert y.v_hi is None or x.v_lo <= y.v_hi
+        assert x.v_hi is None or y.v_lo <= x.v_hi
 
 
 def test_resume_refuses_a_different_scenario(tmp_path):
@@ -283,8 +317,10 @@ def test_resume_with_early_clip_loses_no_finished_slice(tmp_path):
     kept = {p.name: (p.stat().st_mtime_ns, p.read_text()) for p in (run / "slices").glob("*.json")}
     got = compute_envelope(sc.system, sc.barrier, k1, settings, out_dir=run, progress=False)
     assert {p: ((run / "slices" / p).stat().st_mtime_ns, (run / "slices" / p).read_text()) for p in kept} == kept, "finished slices were recomputed"
-    key = lambda r: [(s.index, s.v_lo, s.v_hi, s.limit, s.target, s.value) for s in r["K1"].slices]
-    assert key(got) == key(ref)
+    # the resumed group (slices 3, 5, 6 of the block 1..6) shares its batches differently from the
+    # uninterrupted one, so its brackets may end elsewhere within delta (EnvelopeSettings.group)
+    _agree_within_delta(got["K1"], ref["K1"], settings.delta)
+    assert [s.limit for s in got["K1"].slices].count("clip") >= 2
     # clip slices hold no raw bracket: a --full-brackets run refuses them ...
     with pytest.raises(ValueError, match="different scenario"):
         compute_envelope(sc.system, sc.barrier, k1, replace(settings, clip_early=False), out_dir=run, progress=False)

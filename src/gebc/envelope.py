@@ -17,9 +17,19 @@ both lie in [m_n - delta, m_n] where m_n is the smallest true limit (with the ca
 ``box_width``, an Inconclusive query of Algorithm 1). Soundness is unchanged: every v_lo is
 proven on its own slice.
 
-Slices are still independent tasks (any number of processes, a Dask cluster, resume): they are
-handed out per controller in theta order, the next slice of the controller with the fewest
-running slices first, each with the P known at that moment. A slice that starts with all its
+Groups (``EnvelopeSettings.group``, default 8). A task decides a block of consecutive slices of
+one controller at once (:func:`decide_slices`): every slice keeps its own best-first front and
+stopping rule, but their boxes share one interval evaluation per step -- the evaluator's cost is
+mostly fixed per run below ~1000 boxes, and a slice of the paper's envelopes holds a few
+hundred to a few thousand boxes, so this halves the direct envelopes of the paper's readings --
+and, under early clip, a slice's target drops to the proven v_lo of an earlier slice of its
+group as soon as that one finishes. Local workers write each slice as it finishes, so an
+interrupted group keeps its finished slices; a resumed group (its finished slices removed)
+shares its batches differently and may end its brackets elsewhere within delta.
+
+Slices are still independent tasks (any number of processes, a Dask cluster, resume): groups
+are handed out per controller in theta order, the next group of the controller with the fewest
+running groups first, each with the P known at that moment. A slice that starts with all its
 predecessors finished is decided the same way by every run (serial runs, resumed runs); with more
 workers than controllers some slices start earlier, with an older, higher P: more work for them,
 and values that can differ from another schedule's within delta. A finished slice's file is
@@ -38,7 +48,7 @@ import time
 from collections import OrderedDict
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal, Sequence
+from typing import Callable, Literal, Sequence
 
 import numpy as np
 
@@ -68,7 +78,9 @@ class EnvelopeSettings:
     per slice; ``box_width``: boxes narrower than this are not split further; ``clip_early``:
     prove only what the monotone clip keeps (see the module docstring; clipped values within
     delta of the full brackets'), ``False``: bracket every slice's own limit (the raw per-slice
-    limits, ``gebc envelope --full-brackets``).
+    limits, ``gebc envelope --full-brackets``); ``group``: consecutive slices of a controller
+    decided together in one task (the direct algorithm: one shared batch per step,
+    :func:`decide_slices`; 1 = a task per slice; not part of a result's identity).
     """
 
     slices: int = 40
@@ -82,6 +94,7 @@ class EnvelopeSettings:
     backend: str = "gebc"
     dump_queries: str | None = None
     clip_early: bool = True
+    group: int = 8
 
     def __post_init__(self) -> None:
         if not isinstance(self.slices, int) or isinstance(self.slices, bool) or self.slices < 1:
@@ -103,6 +116,8 @@ class EnvelopeSettings:
         finite_number(self.box_width, "algorithm.box_width", positive=True)
         if self.backend not in BACKENDS:
             raise InputError("algorithm.backend", f"unknown backend {self.backend!r}", f"choose one of {list(BACKENDS)}")
+        if isinstance(self.group, bool) or not isinstance(self.group, int) or self.group < 1:
+            raise InputError("algorithm.group", f"must be a positive integer, got {self.group!r}", "slices decided together per task; 1 = one per task")
         if not isinstance(self.clip_early, bool):
             raise InputError("algorithm.clip_early", f"must be true or false, got {self.clip_early!r}")
         if self.backend != "gebc" and self.algorithm != "paper":
@@ -143,6 +158,110 @@ def barrier_holds(barrier: Barrier, theta_hi: float) -> bool:
     return bool(value.lo >= 0)
 
 
+@dataclass
+class _Front:
+    """One slice's best-first front in :func:`bracket_slices`."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    top: float
+    exact: bool
+    key: np.ndarray = None  # type: ignore[assignment]
+    v_hi: float = math.inf
+    witness: Witness | None = None
+    boxes: int = 0
+    stuck: float = math.inf  # smallest key among boxes that cannot be split further
+    result: tuple | None = None
+
+    def __post_init__(self) -> None:
+        self.key = np.zeros(len(self.lo))
+
+    def lower(self) -> float:
+        ceiling = min(self.v_hi, self.top)
+        return min(float(self.key.min()) if len(self.key) else ceiling, self.stuck, ceiling)
+
+    def finished(self, delta: float, max_boxes: int) -> bool:
+        ceiling = min(self.v_hi, self.top)
+        return (ceiling - self.lower() <= delta and (self.v_hi < self.top or not self.exact)) or not len(self.key) or self.boxes >= max_boxes
+
+    def take(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Remove and return the ``n`` boxes of smallest key (all when fewer)."""
+        if len(self.key) > n:
+            chosen = np.argpartition(self.key, n - 1)[:n]
+            rest = np.ones(len(self.key), bool)
+            rest[chosen] = False
+            out = self.lo[chosen], self.hi[chosen]
+            self.lo, self.hi, self.key = self.lo[rest], self.hi[rest], self.key[rest]
+            return out
+        out = self.lo, self.hi
+        self.lo, self.hi, self.key = self.lo[:0], self.hi[:0], self.key[:0]
+        return out
+
+
+def bracket_slices(cond: CompiledCondition, slices: Sequence[dict], delta: float, *, max_boxes: int = 2_000_000, box_width: float = 1e-7,
+                   batch_size: int = 4096, min_take: int = 64, tighten: bool = False,
+                   on_finish: Callable[[int, tuple], None] | None = None) -> list[tuple[float, float | None, int, Witness | None, float]]:
+    """:func:`bracket_slice` for several slices at once: each keeps its own best-first front and
+    its own stopping rule, but their boxes share one evaluation per batch (the interval
+    evaluator's cost per run is mostly fixed below ~1000 boxes: measured 45 ms per run + 0.11 ms
+    per box, so slices of a few hundred boxes each ran 3-4x slower per box alone).
+
+    ``slices``: dicts with ``theta_lo``, ``theta_hi``, ``v_top``, ``exact`` and optionally
+    ``boxes`` (an initial covering). ``tighten`` (early clip within the group): when a slice
+    finishes, every later slice's target becomes at most its proven v_lo (the monotone clip
+    keeps no more), and is then proven exactly. Returns per slice ``(v_lo, v_hi, boxes,
+    witness, top)``, ``top`` the target it ended with; ``on_finish(k, result)`` hears of each
+    slice as soon as it is decided.
+    """
+    fronts = []
+    for sl in slices:
+        lo, hi = sl.get("boxes") or cond.initial_boxes(Region(sl["theta_lo"], sl["theta_hi"], 0.0, sl["v_top"]))
+        fronts.append(_Front(lo, hi, float(sl["v_top"]), bool(sl.get("exact", False))))
+    splittable = np.ones(cond.dim, bool)
+    while True:
+        active = []
+        for k, f in enumerate(fronts):
+            if f.result is not None:
+                continue
+            if f.finished(delta, max_boxes):
+                f.result = (f.lower(), None if math.isinf(f.v_hi) else f.v_hi, f.boxes, f.witness, f.top)
+                if on_finish is not None:
+                    on_finish(k, f.result)
+                if tighten:
+                    for later in fronts[k + 1:]:
+                        if later.result is None and f.result[0] < later.top:
+                            later.top, later.exact = f.result[0], True
+                continue
+            active.append(k)
+        if not active:
+            break
+        take = max(min_take, batch_size // len(active))
+        parts = [fronts[k].take(take) for k in active]
+        owner = np.concatenate([np.full(len(p[0]), n) for n, p in enumerate(parts)])
+        b_lo, b_hi = np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+        tops = np.array([fronts[k].top for k in active])[owner]
+        radius, smear, probe, value = cond.first_violation(b_lo, b_hi, tops if len(active) > 1 else float(tops[0]))
+        bad, r = value.hi < 0, cond.probe_radius(probe)
+        for n, k in enumerate(active):
+            f, mine = fronts[k], owner == n
+            f.boxes += int(mine.sum())
+            if (bad & mine).any():
+                i = int(np.argmin(np.where(bad & mine, r, np.inf)))
+                if r[i] < f.v_hi:
+                    f.v_hi, f.witness = float(r[i]), Witness.from_probe(cond, probe[i], (value.lo[i], value.hi[i]))
+            keep = mine & (radius < min(f.v_hi, f.top))
+            lo, hi, rad, sm = b_lo[keep], b_hi[keep], radius[keep], smear[keep]
+            if not len(lo):
+                continue
+            tiny = np.all((hi - lo <= box_width) | ~splittable, axis=1)
+            if tiny.any():
+                f.stuck = min(f.stuck, float(rad[tiny].min()))
+                lo, hi, rad, sm = lo[~tiny], hi[~tiny], rad[~tiny], sm[~tiny]
+            a_lo, a_hi, c_lo, c_hi = split(lo, hi, split_axis(lo, hi, sm, splittable, box_width))
+            f.lo, f.hi, f.key = np.concatenate([f.lo, a_lo, c_lo]), np.concatenate([f.hi, a_hi, c_hi]), np.concatenate([f.key, rad, rad])
+    return [f.result for f in fronts]  # type: ignore[misc]
+
+
 def bracket_slice(cond: CompiledCondition, theta_lo: float, theta_hi: float, v_top: float, delta: float, *, max_boxes: int = 2_000_000, box_width: float = 1e-7, batch_size: int = 4096,
                   exact: bool = False, boxes: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[float, float | None, int, Witness | None]:
     """Direct envelope of one slice: one branch and bound over boxes keyed by a rigorous lower
@@ -159,49 +278,41 @@ def bracket_slice(cond: CompiledCondition, theta_lo: float, theta_hi: float, v_t
     usual below v_top.
 
     ``boxes``: the slice's initial covering, when it is not ``theta_lo <= theta <= theta_hi``
-    (slices by barrier level, :mod:`gebc.levels`).
+    (slices by barrier level, :mod:`gebc.levels`). Several slices at once: :func:`bracket_slices`.
     """
-    lo, hi = cond.initial_boxes(Region(theta_lo, theta_hi, 0.0, v_top)) if boxes is None else boxes
-    key = np.zeros(len(lo))
-    splittable = np.ones(cond.dim, bool)
-    v_hi, witness, boxes = math.inf, None, 0
-    stuck = math.inf  # smallest key among boxes that cannot be split further
-    while True:
-        ceiling = min(v_hi, v_top)
-        v_lo = min(float(key.min()) if len(key) else ceiling, stuck, ceiling)
-        if (ceiling - v_lo <= delta and (v_hi < v_top or not exact)) or not len(key) or boxes >= max_boxes:
-            break
-        if len(key) > batch_size:
-            take = np.argpartition(key, batch_size - 1)[:batch_size]
-            rest = np.ones(len(key), bool)
-            rest[take] = False
-            b_lo, b_hi = lo[take], hi[take]
-            lo, hi, key = lo[rest], hi[rest], key[rest]
-        else:
-            b_lo, b_hi = lo, hi
-            lo, hi, key = lo[:0], hi[:0], key[:0]
-        boxes += len(b_lo)
-        radius, smear, probe, value = cond.first_violation(b_lo, b_hi, v_top)
-        bad = value.hi < 0
-        if bad.any():
-            r = cond.probe_radius(probe)
-            i = int(np.argmin(np.where(bad, r, np.inf)))
-            if r[i] < v_hi:
-                v_hi = float(r[i])
-                witness = Witness.from_probe(cond, probe[i], (value.lo[i], value.hi[i]))
-        keep = radius < min(v_hi, v_top)
-        b_lo, b_hi, radius, smear = b_lo[keep], b_hi[keep], radius[keep], smear[keep]
-        if not len(b_lo):
-            continue
-        tiny = np.all((b_hi - b_lo <= box_width) | ~splittable, axis=1)
-        if tiny.any():
-            stuck = min(stuck, float(radius[tiny].min()))
-            b_lo, b_hi, radius, smear = b_lo[~tiny], b_hi[~tiny], radius[~tiny], smear[~tiny]
-        a_lo, a_hi, c_lo, c_hi = split(b_lo, b_hi, split_axis(b_lo, b_hi, smear, splittable, box_width))
-        lo = np.concatenate([lo, a_lo, c_lo])
-        hi = np.concatenate([hi, a_hi, c_hi])
-        key = np.concatenate([key, radius, radius])
-    return v_lo, (None if math.isinf(v_hi) else v_hi), boxes, witness
+    spec = {"theta_lo": theta_lo, "theta_hi": theta_hi, "v_top": v_top, "exact": exact, "boxes": boxes}
+    return bracket_slices(cond, [spec], delta, max_boxes=max_boxes, box_width=box_width, batch_size=batch_size)[0][:4]
+
+
+def _slice_plan(conditions: Conditions, rc: CompiledCondition, settings: EnvelopeSettings, index: int) -> dict:
+    """Slice ``index``'s range, rigorous cap, B >= 0 check, covering and compiled condition: theta
+    slices of the paper's barrier, level slices of a family (:func:`gebc.levels.slice_setup`)."""
+    if isinstance(conditions.barrier, Barrier):
+        edges = settings.slice_edges(conditions.barrier)
+        a, b = float(edges[index - 1]), float(edges[index])
+        return {"coordinate_lo": a, "coordinate_hi": b, "cap": cap_bounds(conditions.barrier, b)[0], "holds": barrier_holds(conditions.barrier, b),
+                "compiled": rc, "boxes": None, "extra": {}}
+    from .levels import slice_setup
+
+    return slice_setup(conditions, rc, settings, index)
+
+
+def _slice_result(plan: dict, index: int, settings: EnvelopeSettings, v_top: float, target: float | None, bracket: tuple, seconds: float,
+                  queries: int = 1, inconclusive: int = 0) -> SliceResult:
+    """The SliceResult of a decided slice, with what limits it (see :class:`SliceResult`)."""
+    v_lo, v_hi, boxes, witness = bracket
+    if target is not None and v_lo >= target:
+        # the target is proven: the clip gives this slice its predecessor's value
+        limit = "clip"
+    elif target is None and v_hi is None and v_top - v_lo <= settings.delta * (1 + 1e-9):
+        # nothing fails below the cap (or v_max) by more than delta: that limit binds
+        limit = "cap" if plan["cap"] <= settings.v_max else "v_max"
+    elif settings.algorithm == "paper":
+        limit = "y2" if inconclusive == 0 else "inconclusive"
+    else:
+        limit = "y2" if v_hi is not None and v_hi - v_lo <= settings.delta * (1 + 1e-9) else "budget"
+    return SliceResult(index, plan["coordinate_lo"], plan["coordinate_hi"], float(v_lo), v_hi, plan["cap"], limit, boxes, seconds, queries, inconclusive,
+                       witness.as_dict() if witness is not None else None, target=target, **plan["extra"])
 
 
 def decide_slice(conditions: Conditions, rc: CompiledCondition, settings: EnvelopeSettings, index: int, clip_value: float | None = None) -> SliceResult:
@@ -215,41 +326,67 @@ def decide_slice(conditions: Conditions, rc: CompiledCondition, settings: Envelo
     The paper's barrier is sliced by theta; a barrier family of :mod:`gebc.barriers` by its level
     (:func:`gebc.levels.slice_setup` gives the slice's covering, cap and coordinates).
     """
-    start = time.perf_counter()
-    boxes0, extra = None, {}
-    if isinstance(conditions.barrier, Barrier):
-        edges = settings.slice_edges(conditions.barrier)
-        a, b = float(edges[index - 1]), float(edges[index])
-        cap_lo, _ = cap_bounds(conditions.barrier, b)
-        holds = barrier_holds(conditions.barrier, b)
-    else:
-        from .levels import slice_setup
-
-        setup = slice_setup(conditions, rc, settings, index)
-        a, b, cap_lo, holds, rc, boxes0, extra = (setup[k] for k in ("coordinate_lo", "coordinate_hi", "cap", "holds", "compiled", "boxes", "extra"))
-    if not holds:
-        return SliceResult(index, a, b, 0.0, 0.0, cap_lo, "barrier", 0, time.perf_counter() - start, **extra)
-    v_top = min(settings.v_max, cap_lo)
-    target = clip_value if clip_value is not None and clip_value < v_top else None
-    top = v_top if target is None else target
     if settings.algorithm == "direct":
-        v_lo, v_hi, boxes, witness = bracket_slice(rc, a, b, top, settings.delta, max_boxes=settings.max_boxes, box_width=settings.box_width,
-                                                   exact=target is not None, boxes=boxes0)
-        queries, inconclusive = 1, 0
-    else:
-        v_lo, v_hi, boxes, witness, queries, inconclusive = bisect_slice(conditions, rc, a, b, top, settings)
-    if target is not None and v_lo >= target:
-        # the target is proven: the clip gives this slice its predecessor's value
-        limit = "clip"
-    elif target is None and v_hi is None and v_top - v_lo <= settings.delta * (1 + 1e-9):
-        # nothing fails below the cap (or v_max) by more than delta: that limit binds
-        limit = "cap" if cap_lo <= settings.v_max else "v_max"
-    elif settings.algorithm == "paper":
-        limit = "y2" if inconclusive == 0 else "inconclusive"
-    else:
-        limit = "y2" if v_hi is not None and v_hi - v_lo <= settings.delta * (1 + 1e-9) else "budget"
-    return SliceResult(index, a, b, float(v_lo), v_hi, cap_lo, limit, boxes, time.perf_counter() - start, queries, inconclusive,
-                       witness.as_dict() if witness is not None else None, target=target, **extra)
+        return decide_slices(conditions, rc, settings, [index], clip_value)[0]
+    start = time.perf_counter()
+    plan = _slice_plan(conditions, rc, settings, index)
+    if not plan["holds"]:
+        return SliceResult(index, plan["coordinate_lo"], plan["coordinate_hi"], 0.0, 0.0, plan["cap"], "barrier", 0, time.perf_counter() - start, **plan["extra"])
+    v_top = min(settings.v_max, plan["cap"])
+    target = clip_value if clip_value is not None and clip_value < v_top else None
+    v_lo, v_hi, boxes, witness, queries, inconclusive = bisect_slice(conditions, plan["compiled"], plan["coordinate_lo"], plan["coordinate_hi"],
+                                                                     v_top if target is None else target, settings)
+    return _slice_result(plan, index, settings, v_top, target, (v_lo, v_hi, boxes, witness), time.perf_counter() - start, queries, inconclusive)
+
+
+def decide_slices(conditions: Conditions, rc: CompiledCondition, settings: EnvelopeSettings, indices: Sequence[int], clip_value: float | None = None,
+                  on_result: Callable[[SliceResult], None] | None = None) -> list[SliceResult]:
+    """Decide several slices of one controller at once with the direct algorithm: one
+    :func:`bracket_slices` over their fronts (shared batches). Each starts with the target
+    ``clip_value`` (see :func:`decide_slice`) and, under early clip, a slice's target drops to
+    the proven v_lo of any earlier slice of the group once that one finishes. Slices whose
+    covering is their own (a level filter's window) are decided one by one. ``on_result``
+    hears of each slice as soon as it is decided (a run keeps it even if interrupted later)."""
+    if len(indices) > 1 and hasattr(rc, "with_window"):  # a level filter: each slice has its own window, no shared batches
+        out, P = [], clip_value
+        for n in indices:
+            (r,) = decide_slices(conditions, rc, settings, [n], P, on_result)
+            out.append(r)
+            if settings.clip_early and r.limit != "barrier":
+                P = r.v_lo if P is None else min(P, r.v_lo)
+        return out
+    start = time.perf_counter()
+    plans = [_slice_plan(conditions, rc, settings, n) for n in indices]
+    specs, tops = [], []
+    for plan in plans:
+        v_top = min(settings.v_max, plan["cap"])
+        target = clip_value if clip_value is not None and clip_value < v_top else None
+        tops.append(v_top)
+        specs.append({"theta_lo": plan["coordinate_lo"], "theta_hi": plan["coordinate_hi"], "v_top": v_top if target is None else target,
+                      "exact": target is not None, "boxes": plan["boxes"]})
+    live = [k for k, plan in enumerate(plans) if plan["holds"]]
+    results: dict[int, SliceResult] = {}
+    spent = [0]
+
+    def finished(j: int, bracket: tuple) -> None:
+        # a slice's time: its share (by boxes) of the group's time so far
+        k = live[j]
+        v_lo, v_hi, boxes, witness, top = bracket
+        spent[0] += boxes
+        share = (time.perf_counter() - start) * boxes / max(1, spent[0])
+        results[k] = _slice_result(plans[k], indices[k], settings, tops[k], top if top < tops[k] else None, (v_lo, v_hi, boxes, witness), share)
+        if on_result is not None:
+            on_result(results[k])
+
+    for k, plan in enumerate(plans):
+        if not plan["holds"]:
+            results[k] = SliceResult(indices[k], plan["coordinate_lo"], plan["coordinate_hi"], 0.0, 0.0, plan["cap"], "barrier", 0, 0.0, **plan["extra"])
+            if on_result is not None:
+                on_result(results[k])
+    if live:
+        bracket_slices(plans[0]["compiled"], [specs[k] for k in live], settings.delta, max_boxes=settings.max_boxes, box_width=settings.box_width,
+                       tighten=settings.clip_early, on_finish=finished)
+    return [results[k] for k in range(len(indices))]
 
 
 def check_region(conditions: Conditions, rc: CompiledCondition, region: Region, settings: EnvelopeSettings):
@@ -396,41 +533,60 @@ _LOADED_LOCK = threading.Lock()
 _LOADED_MAX = 16
 
 
-def _slice_task(name: str, index: int, clip_value: float | None = None, job: EnvelopeJob | PackedJob | None = None) -> SliceResult:
-    """Decide one slice: of ``_JOBS[name]`` (inherited by forked workers) or of ``job``."""
+def _slice_task(name: str, index: int | Sequence[int], clip_value: float | None = None, job: EnvelopeJob | PackedJob | None = None,
+                slice_dir: str | None = None) -> SliceResult | list[SliceResult]:
+    """Decide one slice, or a group of slices (a list of results): of ``_JOBS[name]`` (inherited
+    by forked workers) or of ``job``. With ``slice_dir`` (local runs) each slice of a group is
+    written there as soon as it is decided, so an interrupted group keeps its finished slices."""
     if isinstance(job, PackedJob):
         job = job.load()
     job = job if job is not None else _JOBS[name]
-    return decide_slice(job.conditions, job.compiled, job.settings, index, clip_value)
+    if isinstance(index, int):
+        return decide_slice(job.conditions, job.compiled, job.settings, index, clip_value)
+    if job.settings.algorithm != "direct":
+        return [decide_slice(job.conditions, job.compiled, job.settings, n, clip_value) for n in index]
+    keep = None if slice_dir is None else (lambda r: write_slice(Path(slice_dir), name, r))
+    return decide_slices(job.conditions, job.compiled, job.settings, index, clip_value, on_result=keep)
+
+
+def write_slice(slice_dir: Path, name: str, result: SliceResult) -> None:
+    """One finished slice's file (atomic), which a rerun with the same directory resumes from."""
+    atomic_write(slice_dir / f"{_safe(name)}-{result.index:04d}.json", json.dumps({"controller": name, **result.as_dict()}))
 
 
 class SliceQueue:
-    """Hands out the slices still to decide, per controller in theta order: the next slice of the
-    controller with the fewest running slices (ties: the first controller), with its
+    """Hands out the slices still to decide, per controller in theta order: the next group of the
+    controller with the fewest running groups (ties: the first controller), with its
     ``clip_value`` -- the smallest proven v_lo among that controller's finished slices before it
-    (``None`` when there is none, or without early clip)."""
+    (``None`` when there is none, or without early clip).
 
-    def __init__(self, names: Sequence[str], slices: int, done: dict[tuple[str, int], SliceResult], clip_early: bool):
+    A group is the slices still to decide among ``group`` consecutive ones (slices 1..G, G+1..2G,
+    ...: fixed blocks, so a resumed or a parallel run forms the same groups)."""
+
+    def __init__(self, names: Sequence[str], slices: int, done: dict[tuple[str, int], SliceResult], clip_early: bool, group: int | dict[str, int] = 1):
         self.names, self.done, self.clip_early = list(names), done, clip_early
-        self.todo = {name: [n for n in range(1, slices + 1) if (name, n) not in done] for name in self.names}
+        sizes = group if isinstance(group, dict) else dict.fromkeys(self.names, group)
+        self.todo = {name: [blk for blk in ([n for n in range(g, min(slices, g + sizes[name] - 1) + 1) if (name, n) not in done]
+                                            for g in range(1, slices + 1, sizes[name])) if blk] for name in self.names}
         self.running = dict.fromkeys(self.names, 0)
 
-    def next(self) -> tuple[str, int, float | None] | None:
+    def next(self) -> tuple[str, tuple[int, ...], float | None] | None:
         waiting = [name for name in self.names if self.todo[name]]
         if not waiting:
             return None
         name = min(waiting, key=lambda nm: self.running[nm])
-        index = self.todo[name].pop(0)
+        indices = tuple(self.todo[name].pop(0))
         self.running[name] += 1
         clip_value = None
         if self.clip_early:
-            known = [self.done[(name, k)].v_lo for k in range(1, index) if (name, k) in self.done]
+            known = [self.done[(name, k)].v_lo for k in range(1, indices[0]) if (name, k) in self.done]
             clip_value = min(known, default=None)
-        return name, index, clip_value
+        return name, indices, clip_value
 
-    def finished(self, name: str, result: SliceResult) -> None:
+    def finished(self, name: str, results: Sequence[SliceResult]) -> None:
         self.running[name] -= 1
-        self.done[(name, result.index)] = result
+        for result in results:
+            self.done[(name, result.index)] = result
 
 
 def compute_envelope(
@@ -480,13 +636,14 @@ def compute_envelope(
 
             check_intersection([barrier, *others])
     described = [barrier.D, barrier.lambda1, barrier.lambda2, barrier.cap_mu1] if paper_barrier else {"barrier": barrier.as_dict(), "others": [b.as_dict() for b in others]}
-    fingerprint = json.dumps({"scenario": scenario, "settings": settings.as_dict(), "controllers": [(c.name, c.output, c.parameters) for c in controllers],
+    identity = {k: v for k, v in settings.as_dict().items() if k != "group"}  # how slices are grouped changes no finished slice
+    fingerprint = json.dumps({"scenario": scenario, "settings": identity, "controllers": [(c.name, c.output, c.parameters) for c in controllers],
                               "system": [system.J, system.uncertainty.kind, system.uncertainty.values],
                               "barrier": described}, sort_keys=True, default=str)
     # slices of a directory written without early clip (or by a gebc before it) are full
     # brackets, valid under early clip too: such a directory is continued, the other way refused
-    full_fingerprint = json.dumps(dict(json.loads(fingerprint), settings={**settings.as_dict(), "clip_early": False}), sort_keys=True, default=str)
-    legacy_settings = {k: v for k, v in settings.as_dict().items() if k != "clip_early"}
+    full_fingerprint = json.dumps(dict(json.loads(fingerprint), settings={**identity, "clip_early": False}), sort_keys=True, default=str)
+    legacy_settings = {k: v for k, v in identity.items() if k != "clip_early"}
     legacy_fingerprint = json.dumps(dict(json.loads(fingerprint), settings=legacy_settings), sort_keys=True, default=str)
     done: dict[tuple[str, int], SliceResult] = {}
     slice_dir = None
@@ -505,20 +662,25 @@ def compute_envelope(
     start = time.perf_counter()
     for c in controllers:
         _JOBS[c.name] = EnvelopeJob(Conditions(system, c, barrier), settings, tuple(others))
-    queue = SliceQueue(names, settings.slices, done, settings.clip_early)
-    if scheduler is None:
-        next_task = queue.next
+    # a group per task where slices share batches (the direct algorithm, one covering for all)
+    sizes = {name: settings.group if settings.algorithm == "direct" and not hasattr(_JOBS[name].compiled, "with_window") else 1 for name in names}
+    queue = SliceQueue(names, settings.slices, done, settings.clip_early, sizes)
+    if scheduler is None:  # local workers write each finished slice of a group themselves
+        where = None if slice_dir is None else str(slice_dir)
+        next_task = lambda: None if (t := queue.next()) is None else (*t, None, where)  # noqa: E731
     else:  # a cluster: each task takes its job along, packed (see PackedJob)
         packed = {name: _JOBS[name].packed() for name in names}
         next_task = lambda: None if (t := queue.next()) is None else (*t, packed[t[0]])  # noqa: E731
     bar = tqdm(total=len(names) * settings.slices, initial=len(done), desc="slices", unit="slice", disable=not progress)
     try:
-        for args, result in run_dynamic(_slice_task, next_task, jobs=jobs, scheduler=scheduler):
+        for args, results in run_dynamic(_slice_task, next_task, jobs=jobs, scheduler=scheduler):
             name = args[0]
-            queue.finished(name, result)
-            if slice_dir is not None:
-                atomic_write(slice_dir / f"{_safe(name)}-{result.index:04d}.json", json.dumps({"controller": name, **result.as_dict()}))
-            bar.update(1)
+            results = results if isinstance(results, list) else [results]
+            queue.finished(name, results)
+            for result in results:
+                if slice_dir is not None:  # (a local group's worker wrote it already: the same file again)
+                    write_slice(slice_dir, name, result)
+                bar.update(1)
     finally:
         bar.close()
         for name in names:
