@@ -107,6 +107,22 @@ class GeometricBarrier(GebcGains):
     def parameters(self) -> dict:
         return {}
 
+    def _axes(self) -> str:
+        """Validate and normalise ``axis`` (body) and ``direction`` (inertial), keeping their exact
+        unit forms; returns the barrier's key prefix (pointing and keep-out families)."""
+        key = f"barriers.{self.label}"
+        b, eb = unit_axis(self.axis, f"{key}.axis")
+        v, ev = unit_axis(self.direction, f"{key}.direction")
+        object.__setattr__(self, "axis", b)
+        object.__setattr__(self, "direction", v)
+        object.__setattr__(self, "_exact", (eb, ev))
+        return key
+
+    def alignment(self, R: sp.Matrix) -> sp.Expr:
+        """``v^T R b`` (exact unit b, v): cos of the angle between the body axis and the direction."""
+        eb, ev = self._exact
+        return (ev.T * R * eb)[0]
+
     def _gains(self, key: str) -> None:
         l1, l2 = check_gains(self.lambda1, self.lambda2, self.cap_mu1, key)
         object.__setattr__(self, "lambda1", l1)
@@ -208,18 +224,9 @@ class Pointing(GeometricBarrier):
     _exact: tuple = field(default=(), repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        key = f"barriers.{self.label}"
-        b, eb = unit_axis(self.axis, f"{key}.axis")
-        v, ev = unit_axis(self.direction, f"{key}.direction")
-        object.__setattr__(self, "axis", b)
-        object.__setattr__(self, "direction", v)
-        object.__setattr__(self, "_exact", (eb, ev))
+        key = self._axes()
         object.__setattr__(self, "alpha", open_angle(self.alpha, f"{key}.alpha"))
         self._gains(key)
-
-    def alignment(self, R: sp.Matrix) -> sp.Expr:
-        eb, ev = self._exact
-        return (ev.T * R * eb)[0]
 
     def expression(self, R: sp.Matrix) -> sp.Expr:
         return self.alignment(R) - sp.cos(exact(self.alpha))
@@ -248,18 +255,12 @@ class KeepOut(GeometricBarrier):
     _exact: tuple = field(default=(), repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        key = f"barriers.{self.label}"
-        b, eb = unit_axis(self.axis, f"{key}.axis")
-        v, ev = unit_axis(self.direction, f"{key}.direction")
-        object.__setattr__(self, "axis", b)
-        object.__setattr__(self, "direction", v)
-        object.__setattr__(self, "_exact", (eb, ev))
+        key = self._axes()
         object.__setattr__(self, "beta", open_angle(self.beta, f"{key}.beta"))
         self._gains(key)
 
     def expression(self, R: sp.Matrix) -> sp.Expr:
-        eb, ev = self._exact
-        return sp.cos(exact(self.beta)) - (ev.T * R * eb)[0]
+        return sp.cos(exact(self.beta)) - self.alignment(R)
 
     @property
     def level_max(self) -> float:
