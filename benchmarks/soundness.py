@@ -26,6 +26,7 @@ import argparse
 import json
 import multiprocessing
 import os
+import subprocess
 import sys
 import time
 from collections import Counter
@@ -145,11 +146,13 @@ def main() -> None:
     saved = load_saved(args.save)
     todo = [i for i in range(args.first_model, args.first_model + models) if (args.seed, args.per_model, i) not in saved]
     results = [saved[(args.seed, args.per_model, i)] for i in range(args.first_model, args.first_model + models) if (args.seed, args.per_model, i) in saved]
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                            cwd=os.path.dirname(os.path.abspath(__file__))).stdout.strip() or "unknown"
     start = time.perf_counter()
     ctx = multiprocessing.get_context("fork")
     with ctx.Pool(args.jobs) as pool:
         for i, res in enumerate(pool.imap_unordered(run_model, todo), 1):
-            res.update(seed=args.seed, per_model=args.per_model, wall=res["compile"] + res["prove"] + res["check"])
+            res.update(seed=args.seed, per_model=args.per_model, commit=commit, wall=res["compile"] + res["prove"] + res["check"])
             results.append(res)
             if args.save:
                 with open(args.save, "a") as f:
