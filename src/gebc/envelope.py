@@ -43,6 +43,7 @@ import json
 import math
 import os
 import pickle
+import sys
 import threading
 import time
 from collections import OrderedDict
@@ -55,7 +56,7 @@ import numpy as np
 from . import intervals
 from .conditions import Conditions
 from .errors import InputError
-from .evaluators import Program
+from .evaluators import Program, warm_kernel
 from .intervals import Interval
 from .controllers import Controller
 from .model import AttitudeSystem, Barrier, finite_number
@@ -660,6 +661,8 @@ def compute_envelope(
             name = d.pop("controller")
             done[(name, d["index"])] = SliceResult(**d)
     start = time.perf_counter()
+    if len(done) < len(names) * settings.slices:  # the workers fork with the kernel loaded
+        warm_kernel(lambda text: tqdm.write(text, file=sys.stderr) if progress else None)
     for c in controllers:
         _JOBS[c.name] = EnvelopeJob(Conditions(system, c, barrier), settings, tuple(others))
     # a group per task where slices share batches (the direct algorithm, one covering for all)

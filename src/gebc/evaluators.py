@@ -10,8 +10,10 @@ reading the same definition.
 
 from __future__ import annotations
 
+import os
+import sys
 import types
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import sympy as sp
@@ -95,7 +97,18 @@ class Program:
         return len(self._code)
 
     def run(self, ns: Any, inputs: Sequence[Any]) -> list[Any]:
-        """Evaluate all expressions with namespace ``ns`` on ``inputs`` (one per variable)."""
+        """Evaluate all expressions with namespace ``ns`` on ``inputs`` (one per variable).
+
+        Over ``gebc.intervals`` / ``gebc.gradients`` with a batch of boxes the compiled kernel
+        runs (:mod:`gebc.kernel`: the same operations, enclosures at least as wide); anything else,
+        and ``GEBC_KERNEL=numpy``, goes to :meth:`interpret`."""
+        if len(inputs) != len(self.variables):
+            raise ValueError(f"expected {len(self.variables)} inputs, got {len(inputs)}")
+        fast = kernel_run(self, self.interpret, len(self.variables), ns, inputs)
+        return self.interpret(ns, inputs) if fast is None else fast
+
+    def interpret(self, ns: Any, inputs: Sequence[Any]) -> list[Any]:
+        """The reference evaluator: the instructions one by one on ``ns``'s values."""
         if len(inputs) != len(self.variables):
             raise ValueError(f"expected {len(self.variables)} inputs, got {len(inputs)}")
         values: list[Any] = list(inputs)
@@ -126,3 +139,72 @@ class Program:
                 values.append(fn(*[values[a] for a in op[2]]))
         return [values[i] for i in self._outputs]
 
+
+
+#: boxes a process evaluates on numpy before it loads the compiled kernel (~0.6 s to import numba
+#: and read the cached machine code: a quick query never pays it, an envelope does at once)
+KERNEL_AFTER_BOXES = 20_000
+_boxes_seen = 0
+
+
+def kernel_module(load: bool = False) -> Any:
+    """:mod:`gebc.kernel` if it is in use in this process (``load``: load it now), else None.
+
+    ``GEBC_KERNEL``: ``auto`` (default: load after :data:`KERNEL_AFTER_BOXES` boxes),
+    ``numba`` (from the first box), ``numpy`` (never: the reference evaluator only)."""
+    mode = os.environ.get("GEBC_KERNEL", "auto")
+    if mode == "numpy":
+        return None
+    module = sys.modules.get("gebc.kernel")
+    if module is None and (load or mode == "numba"):
+        try:
+            from . import kernel as module
+        except ImportError:  # pragma: no cover - numba missing: numpy throughout
+            return None
+    return module if module is not None and module.numba is not None else None
+
+
+def warm_kernel(note: Callable[[str], None] | None = None) -> None:
+    """Load the kernel now (before forking workers, so that they share it); ``note`` hears of a
+    first compilation on this machine (it takes seconds, then stays cached)."""
+    kernel = kernel_module(load=True)
+    if kernel is not None:
+        seconds = kernel.warm()
+        if seconds > 3 and note is not None:
+            note(f"compiled gebc's interval kernel in {seconds:.0f} s (once per machine: cached for later runs)")
+
+
+def kernel_run(owner: Any, function: Any, n_inputs: int, ns: Any, inputs: Sequence[Any]) -> list[Any] | None:
+    """``function(ns, inputs)`` on the compiled kernel when it can take it (interval or gradient
+    namespace, Interval/Gradient inputs with one batch axis), else None. The lowered code is kept
+    on ``owner`` (traced once)."""
+    global _boxes_seen
+    from . import gradients, intervals
+
+    if ns is not intervals and ns is not gradients:
+        return None
+    kernel = kernel_module()
+    if kernel is None:
+        if os.environ.get("GEBC_KERNEL", "auto") != "auto":
+            return None
+        first = inputs[0] if inputs else None
+        first = getattr(first, "value", first)
+        _boxes_seen += len(first.lo) if isinstance(first, intervals.Interval) and first.lo.ndim == 1 else 0
+        if _boxes_seen < KERNEL_AFTER_BOXES or (kernel := kernel_module(load=True)) is None:
+            return None
+    lowered = owner.__dict__.get("_lowered", None)
+    if lowered is None:
+        lowered = kernel.lower(function, n_inputs) or False
+        owner.__dict__["_lowered"] = lowered
+    if lowered is False:
+        return None
+    try:
+        if ns is gradients and any(isinstance(x, gradients.Gradient) for x in inputs):
+            if not all(isinstance(x, (gradients.Gradient, intervals.Interval)) for x in inputs):
+                return None
+            return lowered.gradients(inputs)
+        if not all(isinstance(x, intervals.Interval) for x in inputs):
+            return None
+        return lowered.intervals(inputs)
+    except kernel.Untraceable:
+        return None

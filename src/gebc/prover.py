@@ -34,7 +34,7 @@ import sympy as sp
 from . import gradients, intervals
 from .conditions import CONDITION_NAMES, Conditions
 from .errors import InputError
-from .evaluators import FLOATS, Program
+from .evaluators import FLOATS, Program, kernel_module, kernel_run
 from .intervals import Interval
 from .model import finite_number
 
@@ -266,6 +266,12 @@ class GenericCondition(CompiledCondition):
         return probe[:, 3]
 
 
+#: steps of the multiplier's golden-section search (t = log offset over a 41-wide range: 30 steps
+#: give t to 2e-5, and the objective is flat at its maximum, so within ~1e-9 of the best) and of
+#: its back-off bisection
+GOLDEN_STEPS, BACKOFF_STEPS = 30, 20
+
+
 class QuadraticCondition(CompiledCondition):
     """A condition quadratic in Omega, over 3-D boxes (theta, polar, azimuth) with a dual multiplier.
 
@@ -338,14 +344,14 @@ class QuadraticCondition(CompiledCondition):
 
         def search(top: np.ndarray) -> np.ndarray:
             """Golden-section search of the unimodal objective over mu = top - exp(t), one new
-            evaluation per step (t to ~1e-8 over the 41-wide log range: the multiplier only needs
-            to be good, the rigorous side checks whatever it is)."""
+            evaluation per step (:data:`GOLDEN_STEPS`: the multiplier only needs to be good, the
+            rigorous side checks whatever it is)."""
             f = lambda t: objective(top - np.exp(t))
             a = np.full(len(c0), math.log(1e-10)) + np.log(scale)
             b = np.full(len(c0), math.log(1e8)) + np.log(scale)
             c, d = b - ratio * (b - a), a + ratio * (b - a)
             fc, fd = f(c), f(d)
-            for _ in range(45):
+            for _ in range(GOLDEN_STEPS):
                 left = fc >= fd  # the maximum lies in [a, d]
                 a, b = np.where(left, a, c), np.where(left, d, b)
                 x = np.where(left, b - ratio * (b - a), a + ratio * (b - a))
@@ -353,9 +359,14 @@ class QuadraticCondition(CompiledCondition):
                 c, d, fc, fd = np.where(left, x, d), np.where(left, c, x), np.where(left, fx, fd), np.where(left, fc, fx)
             return 0.5 * (a + b)
 
+        margin = np.broadcast_to(np.asarray(margin, dtype=float), c0.shape)
+        searched = None
+        if (kernel := kernel_module()) is not None:
+            searched = kernel.multiplier_search(np.ascontiguousarray(lam), np.ascontiguousarray(beta), np.ascontiguousarray(c0, dtype=float), scale,
+                                                np.ascontiguousarray(margin), 0.0 if shell is None else float(shell), shell is None)
         with np.errstate(all="ignore"):
             top = np.minimum(lam[:, 0], 0.0)
-            mu_star = top - np.exp(search(top))
+            mu_star = top - np.exp(search(top) if searched is None else searched[0])
             omega = -0.5 * np.einsum("mij,mj->mi", vec, beta / (lam - mu_star[:, None]))
             # g = 0 (e.g. theta = 0): the minimizer lies along the eigenvector of lambda_min
             reach = shell if shell is not None else np.sqrt(np.maximum(c0, 0.0) / np.maximum(-lam[:, 0], 1e-300))
@@ -365,11 +376,13 @@ class QuadraticCondition(CompiledCondition):
             # from the singularity while the bound stays nearly as good (proofs give up half their
             # margin, envelopes 1e-6 of rho^2): a wider margin keeps M - mu I definite over the box
             top = np.minimum(lam[:, 0] - 1.05 * margin, 0.0)
+            if searched is not None:
+                return top - np.exp(searched[1]), omega
             t_best = search(top)
             f_best = objective(top - np.exp(t_best))
             target = f_best - (0.5 if shell is not None else 1e-6) * np.maximum(f_best, 0.0)
             a, b = t_best, np.full(len(c0), math.log(1e8)) + np.log(scale)
-            for _ in range(32):
+            for _ in range(BACKOFF_STEPS):
                 t = 0.5 * (a + b)
                 ok = objective(top - np.exp(t)) >= target
                 a, b = np.where(ok, t, a), np.where(ok, b, t)
@@ -392,6 +405,11 @@ class QuadraticCondition(CompiledCondition):
         F = c0 - q / (4.0 * det)
         return n11, a33, det, F
 
+    def _run_dual(self, ns, values: list) -> list:
+        """:meth:`_dual` of (10 coefficients, mu) over ``ns`` (on the compiled kernel when it can)."""
+        fast = kernel_run(self, lambda ns_, v: self._dual(v[:10], v[10]), 11, ns, values)
+        return self._dual(values[:10], values[10]) if fast is None else fast
+
     def _coefficients(self, lo: np.ndarray, hi: np.ndarray) -> tuple[list, list, Interval, np.ndarray]:
         """Interval gradients of M, g, c0 over the boxes, their values at the centres, the
         offsets of the mean-value form, and the spectral-norm spread of M over each box."""
@@ -409,8 +427,8 @@ class QuadraticCondition(CompiledCondition):
         """(positive definiteness of M - mu I over each box, enclosure of F over each box)."""
         mu_iv = Interval(mu)
         with np.errstate(all="ignore"):
-            outs_box = self._dual(box, mu_iv)
-            outs_centre = self._dual(at_centre, mu_iv)
+            outs_box = self._run_dual(gradients, [*box, mu_iv])
+            outs_centre = self._run_dual(intervals, [*at_centre, mu_iv])
             encs = [mean_value(b, c, offsets) for b, c in zip(outs_box, outs_centre)]
         pd = (encs[0].lower > 0) & (encs[1].lower > 0) & (encs[2].lower > 0)
         return pd, encs[3]

@@ -1,0 +1,306 @@
+"""The compiled kernel (gebc.kernel) against the numpy reference evaluator and mpmath.
+
+The kernel runs the reference's operations in the same order with a cheaper outward rounding of
+at least one ulp, so every kernel enclosure must CONTAIN the reference's (which test_intervals.py
+and test_gradients.py check against mpmath) and stay within a few ulps of it. Checked per
+operation on the adversarial intervals of test_intervals.py, on the examples' real conditions
+(coefficients, dual and point programs), on compositions against 40-digit mpmath, and end to end
+(an envelope slice decided by both agrees within delta).
+"""
+
+import glob
+import os
+
+import mpmath
+import numpy as np
+import pytest
+
+from gebc import gradients as G
+from gebc import intervals as I
+from gebc import kernel
+from gebc.conditions import Conditions
+from gebc.config import load_scenario
+from gebc.evaluators import Program
+from gebc.gradients import Gradient
+from gebc.intervals import Interval
+from gebc.model import Barrier
+from gebc.prover import PAPER_CHART, QuadraticCondition, compile_condition
+from test_intervals import _atan2_boxes, _cat, _near, _trig_intervals, rand_intervals
+
+EXAMPLES = os.path.join(os.path.dirname(__file__), "..", "examples")
+ULPS = 2.0**-52
+
+
+def _lowered(fn, n):
+    low = kernel.lower(fn, n)
+    assert low is not None
+    return low
+
+
+def assert_contains(fast: Interval, ref: Interval, ulps: float = 24, what: str = ""):
+    """fast contains ref elementwise (nan in ref: fast nan too) and is not much wider."""
+    flo, fhi = np.broadcast_to(fast.lo, np.shape(ref.lo)), np.broadcast_to(fast.hi, np.shape(ref.hi))
+    rlo, rhi = np.asarray(ref.lo), np.asarray(ref.hi)
+    ref_nan = np.isnan(rlo) | np.isnan(rhi)
+    assert np.all(np.isnan(flo[ref_nan]) | np.isnan(fhi[ref_nan]) | ((flo[ref_nan] == -np.inf) & (fhi[ref_nan] == np.inf))), f"{what}: reference NaN, kernel not"
+    ok = ref_nan | ((flo <= rlo) & (fhi >= rhi))
+    bad = np.flatnonzero(~ok.ravel())
+    assert bad.size == 0, f"{what}: kernel misses the reference at {bad[:5]}: {flo.ravel()[bad[:3]]}..{fhi.ravel()[bad[:3]]} vs {rlo.ravel()[bad[:3]]}..{rhi.ravel()[bad[:3]]}"
+    with np.errstate(all="ignore"):
+        # the extra rounding is an ulp or so of the intermediate values per operation: at most the
+        # reference's own width (which holds that rounding once) plus ``ulps`` of the magnitude
+        slack = (rhi - rlo) + np.maximum(np.abs(rlo), np.abs(rhi)) * ulps * ULPS + 1e-300
+        tight = ref_nan | (np.maximum(np.abs(rlo), np.abs(rhi)) > 1e300) | ((rlo - flo <= slack) & (fhi - rhi <= slack))
+    loose = np.flatnonzero(~tight.ravel())
+    assert loose.size == 0, f"{what}: kernel wider than the reference by more than its width + {ulps} ulps at {loose[:5]}: {flo.ravel()[loose[:3]]}..{fhi.ravel()[loose[:3]]} vs {rlo.ravel()[loose[:3]]}..{rhi.ravel()[loose[:3]]}"
+
+
+# one operation at a time, on the interval tests' adversarial distributions ----------------------
+UNARY = {
+    "neg": (lambda ns, v: [-v[0]], lambda x: I.neg(x), rand_intervals),
+    "sqrt": (lambda ns, v: [ns.sqrt(v[0])], I.sqrt, lambda rng, n: _cat(rand_intervals(rng, n), _near(rng, 300, [0.0], (-320, -1)))),
+    "abs": (lambda ns, v: [ns.abs_(v[0])], I.abs_, rand_intervals),
+    "exp": (lambda ns, v: [ns.exp(v[0])], I.exp, lambda rng, n: _cat(rand_intervals(rng, n), _near(rng, 300, [0.0, 700.0, -745.0, 709.78], (-16, 0)))),
+    "log": (lambda ns, v: [ns.log(v[0])], I.log, lambda rng, n: _cat(rand_intervals(rng, n), _near(rng, 300, [1.0, 0.0], (-310, -1)))),
+    "sin": (lambda ns, v: [ns.sin(v[0])], I.sin, lambda rng, n: _trig_intervals(rng)),
+    "cos": (lambda ns, v: [ns.cos(v[0])], I.cos, lambda rng, n: _trig_intervals(rng)),
+    "atan": (lambda ns, v: [ns.atan(v[0])], I.atan, rand_intervals),
+    "asin": (lambda ns, v: [ns.asin(v[0])], I.asin, lambda rng, n: _cat(_near(rng, 600, [-1.0, 1.0, 0.0], (-17, -1)), rand_intervals(rng, n))),
+    "acos": (lambda ns, v: [ns.acos(v[0])], I.acos, lambda rng, n: _cat(_near(rng, 600, [-1.0, 1.0, 0.0], (-17, -1)), rand_intervals(rng, n))),
+    **{f"pow{k}": (lambda ns, v, k=k: [v[0] ** k], lambda x, k=k: I.pow_int(x, k), rand_intervals) for k in (0, 1, 2, 3, 4, 5, 7, 8)},
+}
+BINARY = {
+    "add": (lambda ns, v: [v[0] + v[1]], I.add),
+    "sub": (lambda ns, v: [v[0] - v[1]], I.sub),
+    "mul": (lambda ns, v: [v[0] * v[1]], I.mul),
+    "div": (lambda ns, v: [v[0] / v[1]], I.div),
+}
+
+
+@pytest.mark.parametrize("name", sorted(UNARY))
+def test_unary_operations_contain_the_reference(name):
+    fn, ref, draw = UNARY[name]
+    rng = np.random.default_rng(sum(map(ord, name)))
+    lo, hi = draw(rng, 1500)
+    x = Interval(lo, hi)
+    (fast,) = _lowered(fn, 1).intervals([x])
+    with np.errstate(all="ignore"):
+        assert_contains(fast, ref(x), what=name)
+
+
+@pytest.mark.parametrize("name", sorted(BINARY))
+def test_binary_operations_contain_the_reference(name):
+    fn, ref = BINARY[name]
+    rng = np.random.default_rng(sum(map(ord, name)))
+    a, b = Interval(*rand_intervals(rng, 3000)), Interval(*rand_intervals(rng, 3000))
+    (fast,) = _lowered(fn, 2).intervals([a, b])
+    with np.errstate(all="ignore"):
+        assert_contains(fast, ref(a, b), what=name)
+    # a scalar operand (constants of the programs are points): broadcast
+    (fast,) = _lowered(lambda ns, v: [fn(ns, [v[0], 0.3])[0]], 1).intervals([a])
+    with np.errstate(all="ignore"):
+        assert_contains(fast, ref(a, I.const(0.3)), what=name + " with a constant")
+
+
+def test_atan2_contains_the_reference():
+    rng = np.random.default_rng(11)
+    xl, xh, yl, yh = _atan2_boxes(rng)
+    y, x = Interval(yl, yh), Interval(xl, xh)
+    (fast,) = _lowered(lambda ns, v: [ns.atan2(v[0], v[1])], 2).intervals([y, x])
+    assert_contains(fast, I.atan2(y, x), what="atan2")
+
+
+def test_nan_and_entire_inputs_give_no_information():
+    nan, inf = np.nan, np.inf
+    a = Interval(np.array([nan, 0.0, -inf, 1.0]), np.array([1.0, nan, inf, 2.0]))
+    b = Interval(np.array([1.0, 1.0, 1.0, -1.0]), np.array([2.0, 2.0, 2.0, 1.0]))
+    for fn, ref in [(lambda ns, v: [v[0] * v[1]], I.mul), (lambda ns, v: [v[0] / v[1]], I.div), (lambda ns, v: [v[0] + v[1]], I.add)]:
+        (fast,) = _lowered(fn, 2).intervals([a, b])
+        with np.errstate(all="ignore"):
+            assert_contains(fast, ref(a, b))
+    (q,) = _lowered(lambda ns, v: [v[0] / v[1]], 2).intervals([b, b])
+    assert q.lo[3] == -np.inf and q.hi[3] == np.inf  # a divisor containing 0: the entire line
+
+
+# gradients: every rule of gebc.gradients -------------------------------------------------------
+def _gradient_inputs(rng, m, n=3, scale=2.0):
+    c = rng.uniform(-scale, scale, (m, n))
+    w = 10.0 ** rng.uniform(-6, 0, (m, 1)) * rng.uniform(0.2, 1.0, (m, n))
+    return G.Gradient.variables(c - w / 2, c + w / 2)
+
+
+GRADIENT_CASES = {
+    "product rules": lambda ns, v: [v[0] * v[1] - v[2] / (v[1] * v[1] + 1), v[0] * 2.5 + 3.0 / (v[2] + 5), -(v[0] ** 3) + v[1] ** 0],
+    "elementary": lambda ns, v: [ns.sin(v[0]) * ns.cos(v[1]) + ns.exp(v[2] / 3), ns.sqrt(v[0] * v[0] + 0.1) + ns.abs_(v[1] - v[2]),
+                                 ns.log(v[0] * v[0] + 1) - ns.atan(v[1] * v[2])],
+    "inverse trig": lambda ns, v: [ns.asin(v[0] / (1 + ns.abs_(v[0]))), ns.acos(v[1] / (2 + v[1] * v[1])), ns.atan2(v[1], v[0]) * 0.5 + ns.atan2(v[2], 3 + v[0] * 0)],
+}
+
+
+def _reference(fn, inputs):
+    """The same function on gebc.gradients' own objects (the numpy reference)."""
+    return fn(G, inputs)
+
+
+@pytest.mark.parametrize("case", sorted(GRADIENT_CASES))
+def test_gradient_rules_contain_the_reference(case):
+    fn = GRADIENT_CASES[case]
+    rng = np.random.default_rng(sum(map(ord, case)))
+    inputs = _gradient_inputs(rng, 2000)
+    fast = _lowered(fn, 3).gradients(inputs)
+    with np.errstate(all="ignore"):
+        ref = _reference(fn, inputs)
+    for k, (f, r) in enumerate(zip(fast, ref)):
+        assert isinstance(f, Gradient) == isinstance(r, Gradient)
+        assert_contains(f.value, r.value, what=f"{case}[{k}] value")
+        assert_contains(f.grad, r.grad, ulps=64, what=f"{case}[{k}] gradient")
+    # a mix of Gradient and plain Interval inputs (only some variables carry a gradient)
+    mixed = [inputs[0], inputs[1].value, inputs[2]]
+    fast = _lowered(fn, 3).gradients(mixed)
+    with np.errstate(all="ignore"):
+        ref = _reference(fn, mixed)
+    for k, (f, r) in enumerate(zip(fast, ref)):
+        assert isinstance(f, Gradient) == isinstance(r, Gradient)
+        assert_contains(getattr(f, "value", f), getattr(r, "value", r), what=f"{case}[{k}] value, mixed")
+        if isinstance(r, Gradient):
+            assert_contains(f.grad, r.grad, ulps=64, what=f"{case}[{k}] gradient, mixed")
+
+
+MPNS = type("MPNS", (), {"sin": staticmethod(mpmath.sin), "cos": staticmethod(mpmath.cos), "sqrt": staticmethod(mpmath.sqrt),
+                         "exp": staticmethod(mpmath.exp), "log": staticmethod(mpmath.log), "asin": staticmethod(mpmath.asin),
+                         "acos": staticmethod(mpmath.acos), "atan": staticmethod(mpmath.atan), "atan2": staticmethod(mpmath.atan2),
+                         "abs_": staticmethod(abs)})
+
+
+@pytest.mark.parametrize("case", sorted(GRADIENT_CASES))
+def test_values_and_derivatives_against_mpmath(case):
+    """At random points of random boxes: the 40-digit value lies in the kernel's value enclosure
+    and its central-difference derivative (40 digits, step 1e-15) in the gradient enclosure."""
+    fn = GRADIENT_CASES[case]
+    rng = np.random.default_rng(7 + sum(map(ord, case)))
+    inputs = _gradient_inputs(rng, 60)
+    fast = _lowered(fn, 3).gradients(inputs)
+    lo = np.column_stack([x.value.lo for x in inputs])
+    hi = np.column_stack([x.value.hi for x in inputs])
+    with mpmath.workdps(40):
+        for box in range(60):
+            for _ in range(3):
+                p = [mpmath.mpf(float(v)) for v in rng.uniform(lo[box], hi[box])]
+                values = fn(MPNS, p)
+                for k, v in enumerate(values):
+                    out = fast[k]
+                    val = out.value if isinstance(out, Gradient) else out
+                    assert mpmath.mpf(float(val.lo[box])) <= v <= mpmath.mpf(float(val.hi[box])), (case, k, box)
+                    if not isinstance(out, Gradient):
+                        continue
+                    for i in range(3):
+                        h = mpmath.mpf("1e-15")
+                        up = [q + h if j == i else q for j, q in enumerate(p)]
+                        dn = [q - h if j == i else q for j, q in enumerate(p)]
+                        if not all(lo[box, j] <= float(u) <= hi[box, j] and lo[box, j] <= float(d) <= hi[box, j] for j, (u, d) in enumerate(zip(up, dn))):
+                            continue
+                        deriv = (fn(MPNS, up)[k] - fn(MPNS, dn)[k]) / (2 * h)
+                        glo, ghi = out.grad.lo[box, i], out.grad.hi[box, i]
+                        slack = mpmath.mpf("1e-20") * (1 + abs(deriv))
+                        assert mpmath.mpf(float(glo)) - slack <= deriv <= mpmath.mpf(float(ghi)) + slack, (case, k, box, i)
+
+
+# the conditions the product proves ---------------------------------------------------------------
+def _example_conditions():
+    out = []
+    for path in sorted(glob.glob(os.path.join(EXAMPLES, "*.toml"))):
+        sc = load_scenario(path)
+        if isinstance(sc.barrier, Barrier) and len(sc.barriers) == 1:
+            out += [(os.path.basename(path), c.name, Conditions(sc.system, c, sc.barrier)) for c in sc.controllers[:2]]
+    return out
+
+
+EXAMPLE_CONDITIONS = _example_conditions()
+
+
+@pytest.mark.parametrize("example,controller,conditions", EXAMPLE_CONDITIONS, ids=[f"{e}-{c}" for e, c, _ in EXAMPLE_CONDITIONS])
+def test_example_conditions_contain_the_reference(example, controller, conditions):
+    """The y2 programs of every example (coefficients over boxes with gradients, at centres, the
+    dual with a multiplier, the point program at probes): kernel enclosures contain numpy's."""
+    compiled = compile_condition(conditions, "y2", chart=PAPER_CHART)
+    assert isinstance(compiled, QuadraticCondition)
+    rng = np.random.default_rng(len(example) * 31 + len(controller))
+    m = 1500
+    c = np.column_stack([rng.uniform(0, 1.0, m), rng.uniform(0, np.pi, m), rng.uniform(-np.pi, np.pi, m)])
+    w = 10.0 ** rng.uniform(-7, -0.7, (m, 1)) * rng.uniform(0.2, 1.0, (m, 3))
+    lo, hi = c - w / 2, c + w / 2
+    program = compiled.coefficient_program
+    with np.errstate(all="ignore"):
+        fast = _lowered(program.interpret, 3).gradients(G.Gradient.variables(lo, hi))
+        ref = program.interpret(G, G.Gradient.variables(lo, hi))
+        for k, (f, r) in enumerate(zip(fast, ref)):
+            rv = r.value if isinstance(r, Gradient) else r
+            assert_contains(f.value if isinstance(f, Gradient) else f, Interval(np.broadcast_to(rv.lo, (m,)), np.broadcast_to(rv.hi, (m,))), 64, f"coefficient {k}")
+            if isinstance(r, Gradient):
+                assert_contains(f.grad, r.grad, 256, f"coefficient {k} gradient")
+        mu = Interval(-10.0 ** rng.uniform(-2, 2, m))
+        boxes = [r if isinstance(r, Gradient) else Gradient(r, Interval(np.zeros((m, 3)))) for r in ref]
+        dual = _lowered(lambda ns, v: compiled._dual(v[:10], v[10]), 11)
+        for f, r in zip(dual.gradients([*boxes, mu]), compiled._dual(boxes, mu)):
+            assert_contains(f.value, r.value, 64, "dual")
+            assert_contains(f.grad, r.grad, 1024, "dual gradient")
+        probes = np.column_stack([c, rng.normal(0, 1.5, (m, 3))])
+        (fast_point,) = _lowered(compiled.point_program.interpret, 6).intervals([Interval(probes[:, i]) for i in range(6)])
+        (ref_point,) = compiled.point_program.interpret(I, [Interval(probes[:, i]) for i in range(6)])
+        assert_contains(fast_point, ref_point, 64, "point program")
+
+
+def test_multiplier_search_matches_numpy(monkeypatch):
+    """The compiled multiplier search is the numpy one box by box (float heuristics, same steps)."""
+    rng = np.random.default_rng(5)
+    m = 400
+    A = rng.normal(size=(m, 3, 3))
+    M = A @ A.transpose(0, 2, 1) - rng.uniform(0, 3, (m, 1, 1)) * np.eye(3)
+    g, c0 = rng.normal(size=(m, 3)), rng.uniform(0.1, 3, m)
+    margin = rng.uniform(0, 0.1, m)
+    for shell in (None, 1.3):
+        monkeypatch.setenv("GEBC_KERNEL", "numba")
+        mu_fast, om_fast = QuadraticCondition.best_multiplier(M, g, c0, shell, margin)
+        monkeypatch.setenv("GEBC_KERNEL", "numpy")
+        mu_ref, om_ref = QuadraticCondition.best_multiplier(M, g, c0, shell, margin)
+        np.testing.assert_allclose(mu_fast, mu_ref, rtol=1e-9)
+        np.testing.assert_allclose(om_fast, om_ref, rtol=1e-7, atol=1e-12)
+
+
+def test_switch_and_fallbacks(monkeypatch):
+    """GEBC_KERNEL=numpy runs the reference exactly; float namespaces, 0-d inputs and negative
+    powers are not traced and run on numpy."""
+    import sympy as sp
+
+    x, y = sp.symbols("x y")
+    program = Program([sp.sin(x) * y**2 + 3, x / (1 + y**2)], (x, y))
+    inputs = [Interval(np.linspace(0, 1, 50), np.linspace(0, 1, 50) + 0.01), Interval(np.full(50, -0.5), np.full(50, 0.5))]
+    monkeypatch.setenv("GEBC_KERNEL", "numpy")
+    ref = program.run(I, inputs)
+    exact = program.interpret(I, inputs)
+    assert all(np.array_equal(a.lo, b.lo) and np.array_equal(a.hi, b.hi) for a, b in zip(ref, exact))
+    monkeypatch.setenv("GEBC_KERNEL", "numba")
+    fast = program.run(I, inputs)
+    assert "_lowered" in program.__dict__ and program.__dict__["_lowered"] is not False
+    for f, r in zip(fast, ref):
+        assert_contains(f, r)
+    scalar = program.run(I, [Interval(0.5), Interval(0.25)])  # no batch axis: numpy
+    assert np.shape(scalar[0].lo) == ()
+    assert kernel.lower(lambda ns, v: [v[0] ** -1], 1) is None
+
+
+def test_decided_slices_agree_within_delta(monkeypatch):
+    """Two slices of the reordered reading decided on the kernel and on numpy: the same limits
+    within delta (each is a proven bracket)."""
+    from gebc import envelope
+
+    sc = load_scenario(os.path.join(EXAMPLES, "paper-gains-reordered.toml"))
+    results = {}
+    for mode in ("numba", "numpy"):
+        monkeypatch.setenv("GEBC_KERNEL", mode)
+        job = envelope.EnvelopeJob(Conditions(sc.system, sc.controllers[0], sc.barrier), sc.settings)
+        results[mode] = envelope.decide_slices(job.conditions, job.compiled, job.settings, [5, 6])
+    for a, b in zip(results["numba"], results["numpy"]):
+        assert abs(a.v_lo - b.v_lo) <= sc.settings.delta
+        for r in (a, b):
+            assert r.v_hi is None or r.v_hi - r.v_lo <= sc.settings.delta * (1 + 1e-9)
