@@ -14,7 +14,7 @@ import typer
 
 from .errors import GebcError, InputError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="Certified safe flight envelopes of attitude controllers (geometric barrier certificates on SO(3)).")
+app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode=None, help="Certified safe flight envelopes of attitude controllers (geometric barrier certificates on SO(3)).")
 
 
 def _fail(err: Exception) -> None:
