@@ -7,6 +7,8 @@ run the direct algorithm only; several barriers give one envelope each, summed h
 
 * ``early``  -- early clip (the default): a slice first proves only what the monotone clip keeps;
 * ``full``   -- ``clip_early=False``: every slice's own limit bracketed within delta;
+* ``numpy``  -- early clip on the numpy reference evaluator (``GEBC_KERNEL=numpy``: no compiled
+  kernel, see gebc.kernel);
 * ``before`` -- the gebc found under ``--before SRC`` (e.g. ``git archive OLD src examples``
   unpacked somewhere), run with its own defaults on its own ``SRC/../examples`` if present.
 
@@ -18,11 +20,12 @@ value (precision the clip throws away), or early clip decided them (limit ``clip
 of that work);
 ``vs docs`` the largest difference to the committed ``docs/<example>/envelope.json`` values, and
 how many of the values are identical, when the settings are the committed ones (N = 40,
-delta = 1e-3, direct). ``--delta-table`` adds the gains-reordered reading at N = 20 and 40 and
-delta = 1e-2, 1e-3, 1e-4.
+delta = 1e-3, direct). ``--delta-table`` adds the gains-reordered reading at N = 10, 20 and 40 and
+delta = 1e-2 ... 1e-5; ``--scaling`` runs every configuration with ``--jobs 1`` and ``--jobs 2``
+and prints the speed-up.
 
     python benchmarks/envelope.py [--jobs 2] [--modes early,full] [--algorithms direct,paper] [--slices 40] [--delta 1e-3]
-                                  [--before /tmp/old/src] [--repeat 2] [--delta-table] [--files paper.toml,...]
+                                  [--before /tmp/old/src] [--repeat 2] [--delta-table] [--scaling] [--files paper.toml,...]
 """
 
 from __future__ import annotations
@@ -65,10 +68,10 @@ def single(file: str, algorithm: str, mode: str, slices: int, delta: float, jobs
     sc = load_scenario(os.path.join(os.environ.get("GEBC_BENCH_EXAMPLES", EXAMPLES), file))
     changes = {"slices": slices, "delta": delta, "algorithm": algorithm}
     has_mode = "clip_early" in {f.name for f in fields(EnvelopeSettings)}
-    if mode in ("early", "full"):
+    if mode in ("early", "full", "numpy"):
         if not has_mode:
             raise SystemExit(f"{gebc.__file__}: this gebc has no clip_early; use mode 'before'")
-        changes["clip_early"] = mode == "early"
+        changes["clip_early"] = mode != "full"
     if group is not None:
         if "group" not in {f.name for f in fields(EnvelopeSettings)}:
             raise SystemExit(f"{gebc.__file__}: this gebc has no group setting")
@@ -114,14 +117,16 @@ def is_paper_barrier(file: str) -> bool:
         return "barrier" in tomllib.load(f)
 
 
-def measure(args: argparse.Namespace, file: str, algorithm: str, mode: str, slices: int, delta: float) -> dict:
+def measure(args: argparse.Namespace, file: str, algorithm: str, mode: str, slices: int, delta: float, jobs: int | None = None) -> dict:
     env = dict(os.environ)
+    if mode == "numpy":
+        env["GEBC_KERNEL"] = "numpy"
     if mode == "before":
         env["PYTHONPATH"] = args.before + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         examples = os.path.join(args.before, "..", "examples")  # the scenario files of that version, if it has them
         if os.path.isdir(examples):
             env["GEBC_BENCH_EXAMPLES"] = examples
-    cmd = [sys.executable, os.path.abspath(__file__), "--single", json.dumps([file, algorithm, mode, slices, delta, args.jobs, args.group])]
+    cmd = [sys.executable, os.path.abspath(__file__), "--single", json.dumps([file, algorithm, mode, slices, delta, jobs or args.jobs, args.group])]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True)
     if out.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed:\n{out.stderr}")
@@ -153,7 +158,7 @@ HEAD = (f"{'scenario':28} {'alg':6} {'N':>3} {'delta':>7} {'mode':6} {'wall s':>
 
 
 def row(r: dict) -> str:
-    mode = r["mode"] + (f"/g{r['group']}" if r.get("group") else "")
+    mode = r["mode"] + (f"/g{r['group']}" if r.get("group") else "") + (f"/j{r['jobs']}" if r["jobs"] != 2 else "")
     return (f"{r['file']:28} {r['algorithm']:6} {r['slices']:3d} {r['delta']:7.0e} {mode:6} {r['wall']:7.2f} "
             f"{r['load'][0]:4.2f}/{r['load'][1]:4.2f} {r['boxes']:9d} {r['clipped_boxes']:9d} {r['peak_mb']:7.0f} "
             f"{r['max_bracket']:11.2e} {docs_difference(r):>20}  {picks(r)}")
@@ -165,11 +170,12 @@ def main() -> None:
     ap.add_argument("--slices", type=int, default=40)
     ap.add_argument("--delta", type=float, default=1e-3)
     ap.add_argument("--algorithms", default="direct,paper")
-    ap.add_argument("--modes", default="early,full", help="comma list of early, full, before")
+    ap.add_argument("--modes", default="early,full", help="comma list of early, full, numpy, before")
+    ap.add_argument("--scaling", action="store_true", help="every configuration with --jobs 1 and 2: the speed-up")
     ap.add_argument("--before", help="src directory of the gebc to measure as mode 'before'")
     ap.add_argument("--files", help="comma list of example files (default: every attitude example)")
     ap.add_argument("--repeat", type=int, default=1, help="run every configuration this many times, alternating the modes")
-    ap.add_argument("--delta-table", action="store_true", help="also: gains reordered at N = 20, 40 and delta = 1e-2, 1e-3, 1e-4")
+    ap.add_argument("--delta-table", action="store_true", help="also: gains reordered at N = 10, 20, 40 and delta = 1e-2 ... 1e-5")
     ap.add_argument("--no-main", action="store_true", help="only the delta table")
     ap.add_argument("--save", help="append every measurement as a JSON line to this file")
     ap.add_argument("--group", type=int, help="slices decided together per task (EnvelopeSettings.group; default: gebc's)")
@@ -186,7 +192,7 @@ def main() -> None:
         files = args.files.split(",") if args.files else attitude_examples()
         configs += [(f, a, args.slices, args.delta) for f in files for a in args.algorithms.split(",") if a == "direct" or is_paper_barrier(f)]
     if args.delta_table:
-        configs += [c for c in (("paper-gains-reordered.toml", "direct", n, d) for n in (20, 40) for d in (1e-2, 1e-3, 1e-4)) if c not in configs]
+        configs += [c for c in (("paper-gains-reordered.toml", "direct", n, d) for n in (10, 20, 40) for d in (1e-2, 1e-3, 1e-4, 1e-5)) if c not in configs]
     print(f"uptime: {subprocess.run(['uptime'], capture_output=True, text=True).stdout.strip()}; {os.cpu_count()} cores; --jobs {args.jobs}")
     print(HEAD, flush=True)
     for cfg in configs:
@@ -199,6 +205,12 @@ def main() -> None:
                 if args.save:
                     with open(args.save, "a") as f:
                         f.write(json.dumps(r) + "\n")
+        if args.scaling:
+            one = measure(args, *cfg[:2], modes[0], *cfg[2:], jobs=1)
+            print(row(one), flush=True)
+            two = [r["wall"] for r in results if r["mode"] == modes[0]]
+            print(f"{'':28} --jobs 1 -> 2: {one['wall']:.2f} s -> {min(two):.2f} s, speed-up {one['wall'] / min(two):.2f}x", flush=True)
+            results.append(one)
         ref = results[0]["values"]
         diff = max(abs(a - b) for r in results for name in ref for a, b in zip(ref[name], r["values"][name]))
         print(f"{'':28} clipped values of all runs above: largest difference {diff:.1e}", flush=True)

@@ -2,14 +2,22 @@
 
 For the paper's K1 and K2 in the three readings of MATH.md: the slice theta in [0.3, 0.37] with
 |Omega| up to just below and just above its certifiable limit (found first with the direct
-bracket), plus the reference region theta in [0, 0.05] x |Omega| <= 1.5.
+bracket), plus the reference region theta in [0, 0.05] x |Omega| <= 1.5 and the easy query of
+issue 11 (K1 of the reordered reading, theta in [0.30, 0.37], |Omega| <= 0.5); then the process
+wall time of ``gebc verify`` on that easy query (start-up, imports, compilation, proof: best of
+``--repeat``; the first run on a machine also fills the compiled-condition cache).
 
-    python benchmarks/prove.py
+    python benchmarks/prove.py [--kernel numba|numpy|auto] [--repeat 5]
+
+``--kernel``: the evaluator of the in-process queries (GEBC_KERNEL, see gebc.kernel; default
+numba, the compiled kernel from the first box).
 """
 
 from __future__ import annotations
 
+import argparse
 import os
+import subprocess
 import sys
 import time
 
@@ -23,6 +31,12 @@ READINGS = {"printed (torque)": "paper.toml", "gains reordered": "paper-gains-re
 
 
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--kernel", default="numba", choices=["numba", "numpy", "auto"])
+    ap.add_argument("--repeat", type=int, default=5)
+    args = ap.parse_args()
+    os.environ["GEBC_KERNEL"] = args.kernel
+    print(f"uptime: {subprocess.run(['uptime'], capture_output=True, text=True).stdout.strip()}; GEBC_KERNEL={args.kernel}")
     a, b = 0.3, 0.37
     print(f"{'reading':18} {'ctrl':4} {'region':34} {'status':13} {'boxes':>8} {'seconds':>8}")
     for reading, file in READINGS.items():
@@ -36,13 +50,25 @@ def main() -> None:
             v_lo, v_hi, boxes, _ = bracket_slice(compiled, a, b, 10.0, 1e-3)
             limit_s = time.perf_counter() - t
             print(f"{reading:18} {ctrl.name:4} limit on theta in [{a}, {b}]: V in [{v_lo:.4f}, {v_hi:.4f}]  ({boxes} boxes, {limit_s:.2f} s; compile {compile_s:.2f} s)")
-            for label, region in (("below", Region(a, b, 0.0, 0.99 * v_lo)), ("above", Region(a, b, 0.0, 1.01 * v_hi)), ("reference", Region(0.0, 0.05, 0.0, 1.5))):
+            queries = [("below", Region(a, b, 0.0, 0.99 * v_lo)), ("above", Region(a, b, 0.0, 1.01 * v_hi)), ("reference", Region(0.0, 0.05, 0.0, 1.5))]
+            if file == "paper-gains-reordered.toml" and ctrl.name == "K1":
+                queries.append(("easy", Region(a, b, 0.0, 0.5)))
+            for label, region in queries:
                 t = time.perf_counter()
                 proof = prove(cond, region, compiled=compiled, keep_leaves=False)
                 dt = time.perf_counter() - t
                 desc = f"{label}: th[{region.theta_lo},{region.theta_hi}] |W|<={region.omega_hi:.4f}"
                 print(f"{reading:18} {ctrl.name:4} {desc:34} {str(proof.status):13} {proof.statistics.boxes:8d} {dt:8.3f}")
         sys.stdout.flush()
+    command = ["gebc", "verify", os.path.join(EXAMPLES, "paper-gains-reordered.toml"), "--controller", "K1", "--theta", "0.30", "0.37", "--omega", "0", "0.5"]
+    walls = []
+    for _ in range(args.repeat):
+        t = time.perf_counter()
+        out = subprocess.run(command, capture_output=True, text=True, env={**os.environ, "GEBC_KERNEL": "auto"})
+        walls.append(time.perf_counter() - t)
+    status = out.stdout.strip().splitlines()[-1] if out.stdout.strip() else out.stderr.strip()[-200:]
+    print(f"process: {' '.join(command[:2])} ... (easy query), exit {out.returncode}: wall {min(walls):.2f} s best of {args.repeat} "
+          f"(all: {', '.join(f'{w:.2f}' for w in walls)}); {status}")
 
 
 if __name__ == "__main__":
