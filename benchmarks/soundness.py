@@ -14,7 +14,9 @@ oracle itself). See tests/soundness_oracle.py for the oracle.
 A campaign larger than one sitting runs in pieces: model ``i`` is drawn from ``(seed, i)`` alone,
 so ``--first-model K`` starts a piece at model K, ``--save FILE`` appends every finished model as a
 JSON line (a rerun with the same file skips the models already in it: an interrupted piece loses
-nothing), and ``--report FILE`` prints the table of everything saved there so far.
+nothing), and ``--report FILE`` prints the table of everything saved there so far. Each saved model
+records the commit and the evaluator (``GEBC_KERNEL``: ``numba`` puts every box on the compiled
+kernel of gebc.kernel, ``auto`` only after a worker's first 20,000).
 
     python benchmarks/soundness.py --regions 10000 --first-model 500 --save soundness-seed1.jsonl --seed 1
     python benchmarks/soundness.py --report soundness-seed1.jsonl
@@ -152,7 +154,7 @@ def main() -> None:
     ctx = multiprocessing.get_context("fork")
     with ctx.Pool(args.jobs) as pool:
         for i, res in enumerate(pool.imap_unordered(run_model, todo), 1):
-            res.update(seed=args.seed, per_model=args.per_model, commit=commit, wall=res["compile"] + res["prove"] + res["check"])
+            res.update(seed=args.seed, per_model=args.per_model, commit=commit, kernel=os.environ.get("GEBC_KERNEL", "auto"), wall=res["compile"] + res["prove"] + res["check"])
             results.append(res)
             if args.save:
                 with open(args.save, "a") as f:
