@@ -428,7 +428,8 @@ def test_checking_runs_none_of_the_provers_arithmetic(monkeypatch):
         raise AssertionError("the checker ran gebc's own arithmetic")
 
     for module, names in ((gebc.intervals, ("add", "sub", "mul", "div", "sin", "cos", "sqrt")), (gebc.gradients, ("add", "mul")),
-                          (gebc.prover, ("prove", "compile_condition")), (gebc.prover.QuadraticCondition, ("try_compile",))):
+                          (gebc.prover, ("prove", "compile_condition")), (gebc.prover.QuadraticCondition, ("try_compile",)),
+                          (gebc.evaluators, ("kernel_run",)), (gebc.prover, ("quadratic_programs",))):
         for name in names:
             if hasattr(module, name):
                 monkeypatch.setattr(module, name, forbidden)

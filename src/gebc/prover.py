@@ -31,7 +31,7 @@ from enum import Enum
 import numpy as np
 import sympy as sp
 
-from . import gradients, intervals
+from . import cache, gradients, intervals
 from .conditions import CONDITION_NAMES, Conditions
 from .errors import InputError
 from .evaluators import FLOATS, Program, kernel_module, kernel_run
@@ -272,6 +272,20 @@ class GenericCondition(CompiledCondition):
 GOLDEN_STEPS, BACKOFF_STEPS = 30, 20
 
 
+def quadratic_programs(expr: sp.Expr) -> tuple[Program, Program] | None:
+    """The programs of a condition quadratic in Omega = (w1, w2, w3): its coefficients
+    (M upper triangle, g, c0) over the attitude chart and the condition itself at a state; None
+    when ``expr`` is not quadratic in Omega. (Cached on disk by :mod:`gebc.cache`.)"""
+    t = sp.Symbol("t")
+    if sp.diff(expr.subs({w: t * w for w in _W}, simultaneous=True), t, 3) != 0:
+        return None
+    zero = {w: 0 for w in _W}
+    grad = [sp.diff(expr, w) for w in _W]
+    M = [sp.diff(grad[i], _W[j]).subs(zero) / 2 for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))]
+    g = [gi.subs(zero) for gi in grad]
+    return Program([*M, *g, expr.subs(zero)], (_T, _P, _A)), Program([expr], (_T, _P, _A, *_W))
+
+
 class QuadraticCondition(CompiledCondition):
     """A condition quadratic in Omega, over 3-D boxes (theta, polar, azimuth) with a dual multiplier.
 
@@ -280,27 +294,21 @@ class QuadraticCondition(CompiledCondition):
 
     dim = 3
 
-    def __init__(self, conditions: Conditions, name: str, expression: sp.Expr, parts: tuple[list, list, sp.Expr], chart: Chart = PAPER_CHART):
+    def __init__(self, conditions: Conditions, name: str, expression: sp.Expr, programs: tuple[Program, Program], chart: Chart = PAPER_CHART):
+        """``programs``: (coefficients M11 M12 M13 M22 M23 M33 g1 g2 g3 c0 over (theta, polar,
+        azimuth), the condition over the six evaluation coordinates), see :func:`quadratic_programs`."""
         self.conditions, self.name, self.expression, self.chart = conditions, name, expression, chart
         self.coordinates = chart.coordinates
-        M, g, c0 = parts
         self.variables = (_T, _P, _A)
-        self.coefficient_program = Program([*M, *g, c0], self.variables)
-        self.point_program = Program([expression], (_T, _P, _A, *_W))
+        self.coefficient_program, self.point_program = programs
 
     @classmethod
     def try_compile(cls, conditions: Conditions, name: str, chart: Chart = PAPER_CHART) -> "QuadraticCondition | None":
         """The quadratic form in Omega, or None when the condition is not quadratic in Omega."""
         W = sp.Matrix(_W)
         expr = chart.symbolic(conditions, W, sum(w**2 for w in _W))[name]
-        t = sp.Symbol("t")
-        if sp.diff(expr.subs({w: t * w for w in _W}, simultaneous=True), t, 3) != 0:
-            return None
-        zero = {w: 0 for w in _W}
-        grad = [sp.diff(expr, w) for w in _W]
-        M = [sp.diff(grad[i], _W[j]).subs(zero) / 2 for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))]
-        g = [gi.subs(zero) for gi in grad]
-        return cls(conditions, name, expr, (M, g, expr.subs(zero)), chart)
+        programs = cache.cached(cache.key("quadratic", sp.srepr(expr)), lambda: quadratic_programs(expr))
+        return None if programs is None else cls(conditions, name, expr, programs, chart)
 
     def state(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         x = np.asarray(points, dtype=float)
