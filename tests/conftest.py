@@ -1,4 +1,5 @@
-"""Fixtures shared by test modules: ``dask_cluster``, a real Dask scheduler and two workers."""
+"""Fixtures shared by test modules: ``dask_cluster``, a real Dask scheduler and two workers; the
+interval kernel compiled once before the workers start (pytest_configure)."""
 
 from __future__ import annotations
 
@@ -131,3 +132,14 @@ def dask_cluster(tmp_path_factory):
         yield cluster
     finally:
         cluster.close()
+
+
+def pytest_configure(config):
+    """Compile (first run on a machine) or load gebc's interval kernel once in the controlling
+    process, before any xdist worker starts: workers then only read numba's cache, never write
+    it concurrently."""
+    if hasattr(config, "workerinput"):
+        return
+    from gebc.evaluators import warm_kernel
+
+    warm_kernel(lambda text: print(text, file=sys.stderr))

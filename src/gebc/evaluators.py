@@ -190,7 +190,10 @@ def kernel_run(owner: Any, function: Any, n_inputs: int, ns: Any, inputs: Sequen
         first = inputs[0] if inputs else None
         first = getattr(first, "value", first)
         _boxes_seen += len(first.lo) if isinstance(first, intervals.Interval) and first.lo.ndim == 1 else 0
-        if _boxes_seen < KERNEL_AFTER_BOXES or (kernel := kernel_module(load=True)) is None:
+        if _boxes_seen < KERNEL_AFTER_BOXES:
+            return None
+        warm_kernel(lambda text: print(text, file=sys.stderr))
+        if (kernel := kernel_module()) is None:
             return None
     lowered = owner.__dict__.get("_lowered", None)
     if lowered is None:
