@@ -154,6 +154,48 @@ def test_uncertainty_kinds_and_closed_form_worst_cases():
     assert (Uncertainty.none().kind, Uncertainty.none().values) == ("none", ())
 
 
+def test_min_dot_of_every_kind_against_sampled_disturbances():
+    """xǁUncertaintyǁmin_dot 4 (``sp.Integer(None)`` for no uncertainty) and 26 (the ball's
+    radius read from ``values[1]``; run F, seed 1 at 63367b0): min over the set of g.d in closed
+    form against the minimum over sampled members (and the extreme member) of the set."""
+    from gebc.model import Uncertainty
+
+    rng = np.random.default_rng(3)
+    g = sympy.Matrix([0.3, -1.2, 0.5])
+    gf = np.array(g, dtype=float).ravel()
+    assert Uncertainty.none().min_dot(g) == 0
+    ball = Uncertainty.ball(0.25)
+    d = rng.normal(size=(20000, 3))
+    d = 0.25 * d / np.linalg.norm(d, axis=1)[:, None]
+    assert float(ball.min_dot(g)) == pytest.approx(-0.25 * np.linalg.norm(gf), rel=1e-12)
+    assert float(ball.min_dot(g)) <= (d @ gf).min() <= float(ball.min_dot(g)) + 1e-3
+    box = Uncertainty.box((0.1, 0.2, 0.3))
+    corners = np.array(box.values) * rng.choice([-1.0, 1.0], size=(64, 3))
+    assert float(box.min_dot(g)) == pytest.approx(min((corners @ gf).min(), -np.dot(np.abs(gf), box.values)), rel=1e-12)
+    assert float(Uncertainty.vector((1.0, 2.0, 3.0)).min_dot(g)) == pytest.approx(float(np.dot(gf, [1.0, 2.0, 3.0])), rel=1e-12)
+    assert [u.describe() for u in (Uncertainty.none(), ball)] == ["none", "ball |d| <= 0.25 rad/s^2"]  # xǁUncertaintyǁdescribe 5
+
+
+def test_gain_and_barrier_checks_name_the_key_and_the_fix():
+    """x_check_gains 18 (lambda2 <= 0 accepted: s^2 - 3 s + 1 has real, POSITIVE roots, an
+    unstable GEBC), xǁBarrierǁ__post_init__ 19 (the hint of a D outside (0, 2) dropped) and
+    xǁBarrierǁcap 19 (the cap at theta = 0 None instead of unbounded); run F at 63367b0."""
+    from gebc.errors import InputError
+    from gebc.model import Barrier, check_gains
+
+    for l2 in (-3.0, 0.0):
+        with pytest.raises(InputError) as err:
+            check_gains(1.0, l2, "larger")
+        assert err.value.field == "barrier.lambda2"
+    with pytest.raises(InputError) as err:
+        Barrier(D=2.5, lambda1=1.0, lambda2=3.0)
+    assert err.value.field == "barrier.D" and "1 - cos(theta_safe)" in err.value.fix
+    barrier = Barrier(D=0.234, lambda1=1.0, lambda2=3.0)
+    caps = barrier.cap(np.array([0.0, 0.3]))
+    assert caps.dtype == float and caps[0] == np.inf and 0 < caps[1] < np.inf
+    assert float(barrier.cap(0.0)) == np.inf
+
+
 # --- certificate.py: the checker's own arithmetic (mutation run at b164868, seed 1) -------------
 @pytest.mark.parametrize("margin, passes", [(1e-3, True), (-1e-3, False)])
 def test_checker_dual_bound_is_the_exact_trust_region_formula(margin, passes):
