@@ -19,7 +19,7 @@ records the commit and the evaluator (``GEBC_KERNEL``: ``numba`` puts every box 
 kernel of gebc.kernel, ``auto`` only after a worker's first 20,000).
 
     python benchmarks/soundness.py --regions 10000 --first-model 500 --save soundness-seed1.jsonl --seed 1
-    python benchmarks/soundness.py --report soundness-seed1.jsonl
+    python benchmarks/soundness.py --report soundness-seed1.jsonl soundness-seed2.jsonl
 """
 
 from __future__ import annotations
@@ -136,13 +136,13 @@ def main() -> None:
     ap.add_argument("--time-limit", type=float, default=2.0, help="prover time limit per region (s)")
     ap.add_argument("--samples", type=int, default=20_000, help="oracle samples per Verified region (then local minimisation)")
     ap.add_argument("--save", help="append each finished model's results to this JSON-lines file (and skip those already in it)")
-    ap.add_argument("--report", help="only print the table of the results saved in this file")
+    ap.add_argument("--report", nargs="+", metavar="FILE", help="only print the table of the results saved in these files (pieces of campaigns)")
     _ARGS = args = ap.parse_args()
     if args.report:
-        saved = sorted(load_saved(args.report).values(), key=lambda r: (r["seed"], r["index"]))
-        seeds = sorted({r["seed"] for r in saved})
-        report(saved, f"saved in {args.report}, seed {', '.join(map(str, seeds))}, models {min(r['index'] for r in saved)}..{max(r['index'] for r in saved)}"
-               f", {sum(r['wall'] for r in saved if 'wall' in r) / 3600:.1f} process-hours")
+        saved = sorted((r for path in args.report for r in load_saved(path).values()), key=lambda r: (r["seed"], r["index"]))
+        pieces = ", ".join(f"seed {seed} models {min(r['index'] for r in saved if r['seed'] == seed)}..{max(r['index'] for r in saved if r['seed'] == seed)}"
+                           for seed in sorted({r["seed"] for r in saved}))
+        report(saved, f"saved in {', '.join(args.report)}: {pieces}, {sum(r['wall'] for r in saved if 'wall' in r) / 3600:.1f} process-hours")
         return
     models = -(-args.regions // args.per_model)
     saved = load_saved(args.save)
