@@ -304,3 +304,28 @@ def test_decided_slices_agree_within_delta(monkeypatch):
         assert abs(a.v_lo - b.v_lo) <= sc.settings.delta
         for r in (a, b):
             assert r.v_hi is None or r.v_hi - r.v_lo <= sc.settings.delta * (1 + 1e-9)
+
+
+def test_auto_mode_loads_the_kernel_only_for_long_work():
+    """GEBC_KERNEL=auto (the default): a quick query stays on numpy (no numba import), a process
+    past KERNEL_AFTER_BOXES boxes switches to the kernel."""
+    import subprocess
+    import sys
+
+    script = f"""
+import os, sys
+os.environ["GEBC_KERNEL"] = "auto"
+from gebc.config import load_scenario
+from gebc.conditions import Conditions
+from gebc.evaluators import KERNEL_AFTER_BOXES
+from gebc.prover import Region, prove
+sc = load_scenario({os.path.join(EXAMPLES, "paper-gains-reordered.toml")!r})
+cond = Conditions(sc.system, sc.controllers[0], sc.barrier)
+quick = prove(cond, Region(0.3, 0.37, 0.0, 0.5))
+print(quick.status, quick.statistics.boxes < KERNEL_AFTER_BOXES, "numba" in sys.modules)
+long = prove(cond, Region(0.3, 0.37, 0.0, 1.4320))
+print(long.status, long.statistics.boxes > KERNEL_AFTER_BOXES, "gebc.kernel" in sys.modules)
+"""
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["Verified", "True", "False", "Verified", "True", "True"]
