@@ -232,385 +232,419 @@ def _jit(**options):
 nb = _jit()
 small = _jit(inline="always")  # the one-liners: numba-level inlining
 inf, nan = math.inf, math.nan
-if True:  # the interpreter's scalar operations (semantics: gebc.intervals, gebc.gradients)
 
-    @small
-    def _dn(x):
-        """Below x by at least one ulp (x - |x| 2^-52 - 2^-1074, any finite x; +inf -> MAX)."""
-        if x == inf:
-            return _MAXF
-        return x - (abs(x) * _EPS + _TINY)
 
-    @small
-    def _up(x):
-        if x == -inf:
-            return -_MAXF
-        return x + (abs(x) * _EPS + _TINY)
+# the interpreter's scalar operations (semantics: gebc.intervals, gebc.gradients) ------------
+@small
+def _dn(x):
+    """Below x by at least one ulp: x - (|x| 2^-52 + 2^-1074); +inf -> MAX as nextafter.
 
-    @nb
-    def _dn4(x):
-        return _dn(_dn(_dn(_dn(x))))
+    Why it is sound: an operation's float result x is the exact value rounded to nearest, so the
+    exact value is above the float just below x (pred x). For normal x, |x| 2^-52 >= ulp(x) (the
+    spacing at x, larger than the spacing below it), so x - |x| 2^-52 <= pred x, and rounding that
+    to nearest stays <= pred x; the 2^-1074 term is the ulp of zero and of the subnormals, where
+    |x| 2^-52 underflows. So _dn(x) <= nextafter(x, -inf): the kernel's ends contain numpy's."""
+    if x == inf:
+        return _MAXF
+    return x - (abs(x) * _EPS + _TINY)
 
-    @nb
-    def _up4(x):
-        return _up(_up(_up(_up(x))))
 
-    @small
-    def _isnan(x):
-        return x != x
+@small
+def _up(x):
+    if x == -inf:
+        return -_MAXF
+    return x + (abs(x) * _EPS + _TINY)
 
-    @small
-    def _fmax(a, b):  # np.maximum: NaN propagates
-        if a != a or b != b:
-            return nan
-        return a if a >= b else b
 
-    @small
-    def _fmin(a, b):
-        if a != a or b != b:
-            return nan
-        return a if a <= b else b
+@nb
+def _dn4(x):
+    return _dn(_dn(_dn(_dn(x))))
 
-    @small
-    def _z(p):  # 0 * inf, inf / inf -> 0 (intervals._minmax4)
-        return 0.0 if p != p else p
 
-    @nb
-    def _minmax4(p1, p2, p3, p4):
-        p1, p2, p3, p4 = _z(p1), _z(p2), _z(p3), _z(p4)
-        return _dn(min(min(p1, p2), min(p3, p4))), _up(max(max(p1, p2), max(p3, p4)))
+@nb
+def _up4(x):
+    return _up(_up(_up(_up(x))))
 
-    @nb
-    def _add(alo, ahi, blo, bhi):
-        return _dn(alo + blo), _up(ahi + bhi)
 
-    @nb
-    def _sub(alo, ahi, blo, bhi):
-        return _dn(alo - bhi), _up(ahi - blo)
+@small
+def _isnan(x):
+    return x != x
 
-    @nb
-    def _mul(alo, ahi, blo, bhi):
-        if alo != alo or ahi != ahi or blo != blo or bhi != bhi:
-            return nan, nan
-        return _minmax4(alo * blo, alo * bhi, ahi * blo, ahi * bhi)
 
-    @nb
-    def _div(alo, ahi, blo, bhi):
-        if alo != alo or ahi != ahi or blo != blo or bhi != bhi:
-            return nan, nan
-        if blo <= 0.0 and bhi >= 0.0:
-            return -inf, inf
-        return _minmax4(alo / blo, alo / bhi, ahi / blo, ahi / bhi)
+@small
+def _fmax(a, b):  # np.maximum: NaN propagates
+    if a != a or b != b:
+        return nan
+    return a if a >= b else b
 
-    @nb
-    def _pow_nonneg(x, n, down):
-        result = nan
-        first = True
-        base = x
-        while True:
-            if n & 1:
-                if first:
-                    result, first = base, False
-                else:
-                    result = result * base
-                    result = _fmax(_dn(result), 0.0) if down else _up(result)
-            n >>= 1
-            if n == 0:
-                return result
-            base = base * base
-            base = _fmax(_dn(base), 0.0) if down else _up(base)
 
-    @nb
-    def _pow(lo, hi, n):
-        if lo != lo or hi != hi:
-            return nan, nan
-        if n == 0:
-            return 1.0, 1.0
-        if n == 1:
-            return lo, hi
-        alo, ahi = abs(lo), abs(hi)
-        if n % 2 == 1:
-            rlo = _pow_nonneg(alo, n, True) if lo >= 0 else -_pow_nonneg(alo, n, False)
-            rhi = _pow_nonneg(ahi, n, False) if hi >= 0 else -_pow_nonneg(ahi, n, True)
-            return rlo, rhi
-        mig = 0.0 if (lo < 0 and hi > 0) else min(alo, ahi)
-        return _pow_nonneg(mig, n, True), _pow_nonneg(max(alo, ahi), n, False)
+@small
+def _fmin(a, b):
+    if a != a or b != b:
+        return nan
+    return a if a <= b else b
 
-    @nb
-    def _sqrt(lo, hi):
-        if hi < 0 or lo != lo or hi != hi:
-            return nan, nan
-        return max(_dn(math.sqrt(max(lo, 0.0))), 0.0), _up(math.sqrt(max(hi, 0.0)))
 
-    @nb
-    def _abs(lo, hi):
-        if lo != lo or hi != hi:
-            return nan, nan
-        alo, ahi = abs(lo), abs(hi)
-        return (0.0 if (lo < 0 and hi > 0) else min(alo, ahi)), max(alo, ahi)
+@small
+def _z(p):  # 0 * inf, inf / inf -> 0 (intervals._minmax4)
+    return 0.0 if p != p else p
 
-    @nb
-    def _exp(lo, hi):
-        return _fmax(_dn4(np.exp(lo)), 0.0), _up4(np.exp(hi))
 
-    @nb
-    def _log(lo, hi):
-        if not hi > 0:
-            return nan, nan
-        return _dn4(np.log(_fmax(lo, 0.0))), _up4(np.log(max(hi, 0.0)))
+@nb
+def _minmax4(p1, p2, p3, p4):
+    p1, p2, p3, p4 = _z(p1), _z(p2), _z(p3), _z(p4)
+    return _dn(min(min(p1, p2), min(p3, p4))), _up(max(max(p1, p2), max(p3, p4)))
 
-    @nb
-    def _contains_point(lo, hi, shift):
-        ka = (lo - shift) / _TWO_PI
-        kb = (hi - shift) / _TWO_PI
-        tol = 1e-12 * (1.0 + _fmax(abs(ka), abs(kb)))
-        return np.floor(kb + tol) >= np.ceil(ka - tol)
 
-    @nb
-    def _trig(lo, hi, is_sin):
-        if lo != lo or hi != hi:
-            return nan, nan
-        if is_sin:
-            flo, fhi, max_shift, min_shift = np.sin(lo), np.sin(hi), np.pi / 2, -np.pi / 2
-        else:
-            flo, fhi, max_shift, min_shift = np.cos(lo), np.cos(hi), 0.0, np.pi
-        rlo = _fmin(_dn4(flo), _dn4(fhi))
-        rhi = _fmax(_up4(flo), _up4(fhi))
-        full = (not np.isfinite(lo)) or (not np.isfinite(hi)) or (hi - lo >= 6.28) or (max(abs(lo), abs(hi)) > 1e8)
-        rhi = 1.0 if (full or _contains_point(lo, hi, max_shift)) else _fmin(rhi, 1.0)
-        rlo = -1.0 if (full or _contains_point(lo, hi, min_shift)) else _fmax(rlo, -1.0)
-        return rlo, rhi
+@nb
+def _add(alo, ahi, blo, bhi):
+    return _dn(alo + blo), _up(ahi + bhi)
 
-    @nb
-    def _asin(lo, hi):
-        if lo > 1.0 or hi < -1.0:
-            return nan, nan
-        return _fmax(_dn4(np.arcsin(_fmax(lo, -1.0))), -_HALF_PI_HI), _fmin(_up4(np.arcsin(_fmin(hi, 1.0))), _HALF_PI_HI)
 
-    @nb
-    def _acos(lo, hi):
-        if lo > 1.0 or hi < -1.0:
-            return nan, nan
-        return _fmax(_dn4(np.arccos(_fmin(hi, 1.0))), 0.0), _fmin(_up4(np.arccos(_fmax(lo, -1.0))), _PI_HI)
+@nb
+def _sub(alo, ahi, blo, bhi):
+    return _dn(alo - bhi), _up(ahi - blo)
 
-    @nb
-    def _atan(lo, hi):
-        return _fmax(_dn4(np.arctan(lo)), -_HALF_PI_HI), _fmin(_up4(np.arctan(hi)), _HALF_PI_HI)
 
-    @nb
-    def _atan2_cut(ylo, yhi, xlo, xhi):
-        finite = np.isfinite(xlo) and np.isfinite(xhi) and np.isfinite(ylo) and np.isfinite(yhi)
-        return (xlo <= 0 and ylo <= 0 and yhi >= 0) or not finite
+@nb
+def _mul(alo, ahi, blo, bhi):
+    if alo != alo or ahi != ahi or blo != blo or bhi != bhi:
+        return nan, nan
+    return _minmax4(alo * blo, alo * bhi, ahi * blo, ahi * bhi)
 
-    @nb
-    def _atan2(ylo, yhi, xlo, xhi):
-        if ylo != ylo or yhi != yhi or xlo != xlo or xhi != xhi:
-            return nan, nan
-        if _atan2_cut(ylo, yhi, xlo, xhi):
-            return -_PI_HI, _PI_HI
-        ylo, yhi, xlo, xhi = ylo + 0.0, yhi + 0.0, xlo + 0.0, xhi + 0.0
-        c0, c1, c2, c3 = np.arctan2(ylo, xlo), np.arctan2(ylo, xhi), np.arctan2(yhi, xlo), np.arctan2(yhi, xhi)
-        return _fmax(_dn4(min(min(c0, c1), min(c2, c3))), -_PI_HI), _fmin(_up4(max(max(c0, c1), max(c2, c3))), _PI_HI)
 
-    @_jit()
-    def _interpreter(code, consts, n_slots, outputs, in_lo, in_hi, in_glo, in_ghi, in_flags):
-        n_in, ng, m = in_glo.shape[0], in_glo.shape[2], in_lo.shape[1]
-        n_out = outputs.shape[0]
-        out_lo, out_hi = np.empty((n_out, m)), np.empty((n_out, m))
-        out_glo, out_ghi = np.zeros((n_out, m, ng)), np.zeros((n_out, m, ng))
-        lo, hi = np.empty((n_slots, CHUNK)), np.empty((n_slots, CHUNK))
-        glo, ghi = np.zeros((n_slots, ng, CHUNK)), np.zeros((n_slots, ng, CHUNK))
-        flag = np.zeros(n_slots, dtype=np.bool_)
-        flag[:n_in] = in_flags
-        for k in range(code.shape[0]):
-            op, d, a, b = code[k, 0], code[k, 1], code[k, 2], code[k, 3]
-            if op == CONST:
-                flag[d] = False
-            elif op in (ADD, SUB, MUL, DIV, ATAN2):
-                flag[d] = flag[a] or flag[b]
+@nb
+def _div(alo, ahi, blo, bhi):
+    if alo != alo or ahi != ahi or blo != blo or bhi != bhi:
+        return nan, nan
+    if blo <= 0.0 and bhi >= 0.0:
+        return -inf, inf
+    return _minmax4(alo / blo, alo / bhi, ahi / blo, ahi / bhi)
+
+
+@nb
+def _pow_nonneg(x, n, down):
+    result = nan
+    first = True
+    base = x
+    while True:
+        if n & 1:
+            if first:
+                result, first = base, False
             else:
-                flag[d] = flag[a]
-        tl, th = np.empty(CHUNK), np.empty(CHUNK)  # scratch: a derivative enclosure per box
-        for start in range(0, m, CHUNK):
-            n = min(CHUNK, m - start)
-            for s in range(n_in):
+                result = result * base
+                result = _fmax(_dn(result), 0.0) if down else _up(result)
+        n >>= 1
+        if n == 0:
+            return result
+        base = base * base
+        base = _fmax(_dn(base), 0.0) if down else _up(base)
+
+
+@nb
+def _pow(lo, hi, n):
+    if lo != lo or hi != hi:
+        return nan, nan
+    if n == 0:
+        return 1.0, 1.0
+    if n == 1:
+        return lo, hi
+    alo, ahi = abs(lo), abs(hi)
+    if n % 2 == 1:
+        rlo = _pow_nonneg(alo, n, True) if lo >= 0 else -_pow_nonneg(alo, n, False)
+        rhi = _pow_nonneg(ahi, n, False) if hi >= 0 else -_pow_nonneg(ahi, n, True)
+        return rlo, rhi
+    mig = 0.0 if (lo < 0 and hi > 0) else min(alo, ahi)
+    return _pow_nonneg(mig, n, True), _pow_nonneg(max(alo, ahi), n, False)
+
+
+@nb
+def _sqrt(lo, hi):
+    if hi < 0 or lo != lo or hi != hi:
+        return nan, nan
+    return max(_dn(math.sqrt(max(lo, 0.0))), 0.0), _up(math.sqrt(max(hi, 0.0)))
+
+
+@nb
+def _abs(lo, hi):
+    if lo != lo or hi != hi:
+        return nan, nan
+    alo, ahi = abs(lo), abs(hi)
+    return (0.0 if (lo < 0 and hi > 0) else min(alo, ahi)), max(alo, ahi)
+
+
+@nb
+def _exp(lo, hi):
+    return _fmax(_dn4(np.exp(lo)), 0.0), _up4(np.exp(hi))
+
+
+@nb
+def _log(lo, hi):
+    if not hi > 0:
+        return nan, nan
+    return _dn4(np.log(_fmax(lo, 0.0))), _up4(np.log(max(hi, 0.0)))
+
+
+@nb
+def _contains_point(lo, hi, shift):
+    ka = (lo - shift) / _TWO_PI
+    kb = (hi - shift) / _TWO_PI
+    tol = 1e-12 * (1.0 + _fmax(abs(ka), abs(kb)))
+    return np.floor(kb + tol) >= np.ceil(ka - tol)
+
+
+@nb
+def _trig(lo, hi, is_sin):
+    if lo != lo or hi != hi:
+        return nan, nan
+    if is_sin:
+        flo, fhi, max_shift, min_shift = np.sin(lo), np.sin(hi), np.pi / 2, -np.pi / 2
+    else:
+        flo, fhi, max_shift, min_shift = np.cos(lo), np.cos(hi), 0.0, np.pi
+    rlo = _fmin(_dn4(flo), _dn4(fhi))
+    rhi = _fmax(_up4(flo), _up4(fhi))
+    full = (not np.isfinite(lo)) or (not np.isfinite(hi)) or (hi - lo >= 6.28) or (max(abs(lo), abs(hi)) > 1e8)
+    rhi = 1.0 if (full or _contains_point(lo, hi, max_shift)) else _fmin(rhi, 1.0)
+    rlo = -1.0 if (full or _contains_point(lo, hi, min_shift)) else _fmax(rlo, -1.0)
+    return rlo, rhi
+
+
+@nb
+def _asin(lo, hi):
+    if lo > 1.0 or hi < -1.0:
+        return nan, nan
+    return _fmax(_dn4(np.arcsin(_fmax(lo, -1.0))), -_HALF_PI_HI), _fmin(_up4(np.arcsin(_fmin(hi, 1.0))), _HALF_PI_HI)
+
+
+@nb
+def _acos(lo, hi):
+    if lo > 1.0 or hi < -1.0:
+        return nan, nan
+    return _fmax(_dn4(np.arccos(_fmin(hi, 1.0))), 0.0), _fmin(_up4(np.arccos(_fmax(lo, -1.0))), _PI_HI)
+
+
+@nb
+def _atan(lo, hi):
+    return _fmax(_dn4(np.arctan(lo)), -_HALF_PI_HI), _fmin(_up4(np.arctan(hi)), _HALF_PI_HI)
+
+
+@nb
+def _atan2_cut(ylo, yhi, xlo, xhi):
+    finite = np.isfinite(xlo) and np.isfinite(xhi) and np.isfinite(ylo) and np.isfinite(yhi)
+    return (xlo <= 0 and ylo <= 0 and yhi >= 0) or not finite
+
+
+@nb
+def _atan2(ylo, yhi, xlo, xhi):
+    if ylo != ylo or yhi != yhi or xlo != xlo or xhi != xhi:
+        return nan, nan
+    if _atan2_cut(ylo, yhi, xlo, xhi):
+        return -_PI_HI, _PI_HI
+    ylo, yhi, xlo, xhi = ylo + 0.0, yhi + 0.0, xlo + 0.0, xhi + 0.0
+    c0, c1, c2, c3 = np.arctan2(ylo, xlo), np.arctan2(ylo, xhi), np.arctan2(yhi, xlo), np.arctan2(yhi, xhi)
+    return _fmax(_dn4(min(min(c0, c1), min(c2, c3))), -_PI_HI), _fmin(_up4(max(max(c0, c1), max(c2, c3))), _PI_HI)
+
+
+@_jit()
+def _interpreter(code, consts, n_slots, outputs, in_lo, in_hi, in_glo, in_ghi, in_flags):
+    n_in, ng, m = in_glo.shape[0], in_glo.shape[2], in_lo.shape[1]
+    n_out = outputs.shape[0]
+    out_lo, out_hi = np.empty((n_out, m)), np.empty((n_out, m))
+    out_glo, out_ghi = np.zeros((n_out, m, ng)), np.zeros((n_out, m, ng))
+    lo, hi = np.empty((n_slots, CHUNK)), np.empty((n_slots, CHUNK))
+    glo, ghi = np.zeros((n_slots, ng, CHUNK)), np.zeros((n_slots, ng, CHUNK))
+    flag = np.zeros(n_slots, dtype=np.bool_)
+    flag[:n_in] = in_flags
+    for k in range(code.shape[0]):
+        op, d, a, b = code[k, 0], code[k, 1], code[k, 2], code[k, 3]
+        if op == CONST:
+            flag[d] = False
+        elif op in (ADD, SUB, MUL, DIV, ATAN2):
+            flag[d] = flag[a] or flag[b]
+        else:
+            flag[d] = flag[a]
+    tl, th = np.empty(CHUNK), np.empty(CHUNK)  # scratch: a derivative enclosure per box
+    for start in range(0, m, CHUNK):
+        n = min(CHUNK, m - start)
+        for s in range(n_in):
+            for j in range(n):
+                lo[s, j], hi[s, j] = in_lo[s, start + j], in_hi[s, start + j]
+                for i in range(ng):
+                    glo[s, i, j], ghi[s, i, j] = in_glo[s, start + j, i], in_ghi[s, start + j, i]
+        for k in range(code.shape[0]):
+            op, d, a, b, p = code[k, 0], code[k, 1], code[k, 2], code[k, 3], code[k, 4]
+            fa = flag[a] if a >= 0 else False
+            fb = flag[b] if b >= 0 else False
+            chain = False  # gradient = (tl, th) * gradient of a
+            if op == CONST:
                 for j in range(n):
-                    lo[s, j], hi[s, j] = in_lo[s, start + j], in_hi[s, start + j]
-                    for i in range(ng):
-                        glo[s, i, j], ghi[s, i, j] = in_glo[s, start + j, i], in_ghi[s, start + j, i]
-            for k in range(code.shape[0]):
-                op, d, a, b, p = code[k, 0], code[k, 1], code[k, 2], code[k, 3], code[k, 4]
-                fa = flag[a] if a >= 0 else False
-                fb = flag[b] if b >= 0 else False
-                chain = False  # gradient = (tl, th) * gradient of a
-                if op == CONST:
-                    for j in range(n):
-                        lo[d, j], hi[d, j] = consts[k, 0], consts[k, 1]
-                elif op == ADD:
-                    for j in range(n):
-                        lo[d, j], hi[d, j] = _add(lo[a, j], hi[a, j], lo[b, j], hi[b, j])
-                    if fa and fb:
-                        for i in range(ng):
-                            for j in range(n):
-                                glo[d, i, j], ghi[d, i, j] = _add(glo[a, i, j], ghi[a, i, j], glo[b, i, j], ghi[b, i, j])
-                    elif fa or fb:
-                        glo[d, :, :n], ghi[d, :, :n] = glo[a if fa else b, :, :n], ghi[a if fa else b, :, :n]
-                elif op == SUB:
-                    for j in range(n):
-                        lo[d, j], hi[d, j] = _sub(lo[a, j], hi[a, j], lo[b, j], hi[b, j])
-                    if fa and fb:
-                        for i in range(ng):
-                            for j in range(n):
-                                glo[d, i, j], ghi[d, i, j] = _sub(glo[a, i, j], ghi[a, i, j], glo[b, i, j], ghi[b, i, j])
-                    elif fa:
-                        glo[d, :, :n], ghi[d, :, :n] = glo[a, :, :n], ghi[a, :, :n]
-                    elif fb:
-                        glo[d, :, :n], ghi[d, :, :n] = -ghi[b, :, :n], -glo[b, :, :n]
-                elif op == NEG:
-                    for j in range(n):
-                        lo[d, j], hi[d, j] = -hi[a, j], -lo[a, j]
-                        for i in range(ng):
-                            if fa:
-                                glo[d, i, j], ghi[d, i, j] = -ghi[a, i, j], -glo[a, i, j]
-                elif op == MUL:
-                    for j in range(n):
-                        lo[d, j], hi[d, j] = _mul(lo[a, j], hi[a, j], lo[b, j], hi[b, j])
-                    if fa and fb:
-                        for i in range(ng):
-                            for j in range(n):
-                                l1, h1 = _mul(lo[b, j], hi[b, j], glo[a, i, j], ghi[a, i, j])
-                                l2, h2 = _mul(lo[a, j], hi[a, j], glo[b, i, j], ghi[b, i, j])
-                                glo[d, i, j], ghi[d, i, j] = _add(l1, h1, l2, h2)
-                    elif fa or fb:  # d(u w) = w du (or u dw)
-                        src, other = (a, b) if fa else (b, a)
-                        for i in range(ng):
-                            for j in range(n):
-                                glo[d, i, j], ghi[d, i, j] = _mul(lo[other, j], hi[other, j], glo[src, i, j], ghi[src, i, j])
-                elif op == DIV:
-                    for j in range(n):
-                        wlo, whi = lo[b, j], hi[b, j]
-                        qlo, qhi = _div(lo[a, j], hi[a, j], wlo, whi)
-                        lo[d, j], hi[d, j] = qlo, qhi
-                        for i in range(ng):
-                            if fa and fb:
-                                l1, h1 = _mul(qlo, qhi, glo[b, i, j], ghi[b, i, j])
-                                l2, h2 = _sub(glo[a, i, j], ghi[a, i, j], l1, h1)
-                                glo[d, i, j], ghi[d, i, j] = _div(l2, h2, wlo, whi)
-                            elif fa:
-                                glo[d, i, j], ghi[d, i, j] = _div(glo[a, i, j], ghi[a, i, j], wlo, whi)
-                            elif fb:
-                                l1, h1 = _mul(qlo, qhi, glo[b, i, j], ghi[b, i, j])
-                                glo[d, i, j], ghi[d, i, j] = _div(-h1, -l1, wlo, whi)
-                elif op == POW:
-                    for j in range(n):
-                        lo[d, j], hi[d, j] = _pow(lo[a, j], hi[a, j], p)
-                    if fa:
-                        if p == 0:
-                            for j in range(n):
-                                for i in range(ng):
-                                    glo[d, i, j], ghi[d, i, j] = 0.0, 0.0
-                        else:
-                            chain = True
-                            for j in range(n):
-                                l1, h1 = _pow(lo[a, j], hi[a, j], p - 1)
-                                tl[j], th[j] = _mul(float(p), float(p), l1, h1)
-                elif op == SQRT:
-                    for j in range(n):
-                        slo, shi = _sqrt(lo[a, j], hi[a, j])
-                        lo[d, j], hi[d, j] = slo, shi
-                        if fa:
-                            l1, h1 = _mul(2.0, 2.0, slo, shi)
-                            tl[j], th[j] = _div(1.0, 1.0, l1, h1)
-                    chain = fa
-                elif op == ABS:
-                    for j in range(n):
-                        ulo, uhi = lo[a, j], hi[a, j]
-                        lo[d, j], hi[d, j] = _abs(ulo, uhi)
-                        if ulo != ulo or uhi != uhi:
-                            tl[j], th[j] = nan, nan
-                        else:
-                            tl[j], th[j] = (1.0 if ulo >= 0 else -1.0), (-1.0 if uhi <= 0 else 1.0)
-                    chain = fa
-                elif op == SIN or op == COS:
-                    for j in range(n):
-                        ulo, uhi = lo[a, j], hi[a, j]
-                        slo, shi = _trig(ulo, uhi, True)
-                        clo, chi = _trig(ulo, uhi, False)
-                        if op == SIN:
-                            lo[d, j], hi[d, j], tl[j], th[j] = slo, shi, clo, chi
-                        else:
-                            lo[d, j], hi[d, j], tl[j], th[j] = clo, chi, -shi, -slo
-                    chain = fa
-                elif op == EXP:
-                    for j in range(n):
-                        elo, ehi = _exp(lo[a, j], hi[a, j])
-                        lo[d, j], hi[d, j], tl[j], th[j] = elo, ehi, elo, ehi
-                    chain = fa
-                elif op == LOG:
-                    for j in range(n):
-                        ulo, uhi = lo[a, j], hi[a, j]
-                        lo[d, j], hi[d, j] = _log(ulo, uhi)
-                        tl[j], th[j] = _div(1.0, 1.0, _fmax(ulo, 0.0), uhi)
-                    chain = fa
-                elif op == ASIN or op == ACOS:
-                    for j in range(n):
-                        ulo, uhi = lo[a, j], hi[a, j]
-                        lo[d, j], hi[d, j] = _asin(ulo, uhi) if op == ASIN else _acos(ulo, uhi)
-                        l1, h1 = _pow(_fmax(ulo, -1.0), _fmin(uhi, 1.0), 2)
-                        l1, h1 = _sub(1.0, 1.0, l1, h1)
-                        l2, h2 = _sqrt(l1, h1)
-                        one = 1.0 if op == ASIN else -1.0
-                        tl[j], th[j] = _div(one, one, l2, h2)
-                    chain = fa
-                elif op == ATAN:
-                    for j in range(n):
-                        ulo, uhi = lo[a, j], hi[a, j]
-                        lo[d, j], hi[d, j] = _atan(ulo, uhi)
-                        l1, h1 = _pow(ulo, uhi, 2)
-                        l1, h1 = _add(1.0, 1.0, l1, h1)
-                        tl[j], th[j] = _div(1.0, 1.0, l1, h1)
-                    chain = fa
-                elif op == ATAN2:
-                    for j in range(n):
-                        ylo, yhi, xlo, xhi = lo[a, j], hi[a, j], lo[b, j], hi[b, j]
-                        lo[d, j], hi[d, j] = _atan2(ylo, yhi, xlo, xhi)
-                        if fa or fb:
-                            cut = _atan2_cut(ylo, yhi, xlo, xhi)
-                            l1, h1 = _pow(xlo, xhi, 2)
-                            l2, h2 = _pow(ylo, yhi, 2)
-                            rlo, rhi = _add(l1, h1, l2, h2)
-                            for i in range(ng):
-                                if fa and fb:
-                                    n1l, n1h = _mul(xlo, xhi, glo[a, i, j], ghi[a, i, j])
-                                    n2l, n2h = _mul(ylo, yhi, glo[b, i, j], ghi[b, i, j])
-                                    nl, nh = _sub(n1l, n1h, n2l, n2h)
-                                elif fa:
-                                    nl, nh = _mul(xlo, xhi, glo[a, i, j], ghi[a, i, j])
-                                else:
-                                    n2l, n2h = _mul(ylo, yhi, glo[b, i, j], ghi[b, i, j])
-                                    nl, nh = -n2h, -n2l
-                                gl, gh = _div(nl, nh, rlo, rhi)
-                                glo[d, i, j], ghi[d, i, j] = (-inf, inf) if cut else (gl, gh)
-                if chain:
+                    lo[d, j], hi[d, j] = consts[k, 0], consts[k, 1]
+            elif op == ADD:
+                for j in range(n):
+                    lo[d, j], hi[d, j] = _add(lo[a, j], hi[a, j], lo[b, j], hi[b, j])
+                if fa and fb:
                     for i in range(ng):
                         for j in range(n):
-                            glo[d, i, j], ghi[d, i, j] = _mul(tl[j], th[j], glo[a, i, j], ghi[a, i, j])
-            for q in range(n_out):
-                s = outputs[q]
+                            glo[d, i, j], ghi[d, i, j] = _add(glo[a, i, j], ghi[a, i, j], glo[b, i, j], ghi[b, i, j])
+                elif fa or fb:
+                    glo[d, :, :n], ghi[d, :, :n] = glo[a if fa else b, :, :n], ghi[a if fa else b, :, :n]
+            elif op == SUB:
                 for j in range(n):
-                    out_lo[q, start + j], out_hi[q, start + j] = lo[s, j], hi[s, j]
-                    if flag[s]:
+                    lo[d, j], hi[d, j] = _sub(lo[a, j], hi[a, j], lo[b, j], hi[b, j])
+                if fa and fb:
+                    for i in range(ng):
+                        for j in range(n):
+                            glo[d, i, j], ghi[d, i, j] = _sub(glo[a, i, j], ghi[a, i, j], glo[b, i, j], ghi[b, i, j])
+                elif fa:
+                    glo[d, :, :n], ghi[d, :, :n] = glo[a, :, :n], ghi[a, :, :n]
+                elif fb:
+                    glo[d, :, :n], ghi[d, :, :n] = -ghi[b, :, :n], -glo[b, :, :n]
+            elif op == NEG:
+                for j in range(n):
+                    lo[d, j], hi[d, j] = -hi[a, j], -lo[a, j]
+                    for i in range(ng):
+                        if fa:
+                            glo[d, i, j], ghi[d, i, j] = -ghi[a, i, j], -glo[a, i, j]
+            elif op == MUL:
+                for j in range(n):
+                    lo[d, j], hi[d, j] = _mul(lo[a, j], hi[a, j], lo[b, j], hi[b, j])
+                if fa and fb:
+                    for i in range(ng):
+                        for j in range(n):
+                            l1, h1 = _mul(lo[b, j], hi[b, j], glo[a, i, j], ghi[a, i, j])
+                            l2, h2 = _mul(lo[a, j], hi[a, j], glo[b, i, j], ghi[b, i, j])
+                            glo[d, i, j], ghi[d, i, j] = _add(l1, h1, l2, h2)
+                elif fa or fb:  # d(u w) = w du (or u dw)
+                    src, other = (a, b) if fa else (b, a)
+                    for i in range(ng):
+                        for j in range(n):
+                            glo[d, i, j], ghi[d, i, j] = _mul(lo[other, j], hi[other, j], glo[src, i, j], ghi[src, i, j])
+            elif op == DIV:
+                for j in range(n):
+                    wlo, whi = lo[b, j], hi[b, j]
+                    qlo, qhi = _div(lo[a, j], hi[a, j], wlo, whi)
+                    lo[d, j], hi[d, j] = qlo, qhi
+                    for i in range(ng):
+                        if fa and fb:
+                            l1, h1 = _mul(qlo, qhi, glo[b, i, j], ghi[b, i, j])
+                            l2, h2 = _sub(glo[a, i, j], ghi[a, i, j], l1, h1)
+                            glo[d, i, j], ghi[d, i, j] = _div(l2, h2, wlo, whi)
+                        elif fa:
+                            glo[d, i, j], ghi[d, i, j] = _div(glo[a, i, j], ghi[a, i, j], wlo, whi)
+                        elif fb:
+                            l1, h1 = _mul(qlo, qhi, glo[b, i, j], ghi[b, i, j])
+                            glo[d, i, j], ghi[d, i, j] = _div(-h1, -l1, wlo, whi)
+            elif op == POW:
+                for j in range(n):
+                    lo[d, j], hi[d, j] = _pow(lo[a, j], hi[a, j], p)
+                if fa:
+                    if p == 0:
+                        for j in range(n):
+                            for i in range(ng):
+                                glo[d, i, j], ghi[d, i, j] = 0.0, 0.0
+                    else:
+                        chain = True
+                        for j in range(n):
+                            l1, h1 = _pow(lo[a, j], hi[a, j], p - 1)
+                            tl[j], th[j] = _mul(float(p), float(p), l1, h1)
+            elif op == SQRT:
+                for j in range(n):
+                    slo, shi = _sqrt(lo[a, j], hi[a, j])
+                    lo[d, j], hi[d, j] = slo, shi
+                    if fa:
+                        l1, h1 = _mul(2.0, 2.0, slo, shi)
+                        tl[j], th[j] = _div(1.0, 1.0, l1, h1)
+                chain = fa
+            elif op == ABS:
+                for j in range(n):
+                    ulo, uhi = lo[a, j], hi[a, j]
+                    lo[d, j], hi[d, j] = _abs(ulo, uhi)
+                    if ulo != ulo or uhi != uhi:
+                        tl[j], th[j] = nan, nan
+                    else:
+                        tl[j], th[j] = (1.0 if ulo >= 0 else -1.0), (-1.0 if uhi <= 0 else 1.0)
+                chain = fa
+            elif op == SIN or op == COS:
+                for j in range(n):
+                    ulo, uhi = lo[a, j], hi[a, j]
+                    slo, shi = _trig(ulo, uhi, True)
+                    clo, chi = _trig(ulo, uhi, False)
+                    if op == SIN:
+                        lo[d, j], hi[d, j], tl[j], th[j] = slo, shi, clo, chi
+                    else:
+                        lo[d, j], hi[d, j], tl[j], th[j] = clo, chi, -shi, -slo
+                chain = fa
+            elif op == EXP:
+                for j in range(n):
+                    elo, ehi = _exp(lo[a, j], hi[a, j])
+                    lo[d, j], hi[d, j], tl[j], th[j] = elo, ehi, elo, ehi
+                chain = fa
+            elif op == LOG:
+                for j in range(n):
+                    ulo, uhi = lo[a, j], hi[a, j]
+                    lo[d, j], hi[d, j] = _log(ulo, uhi)
+                    tl[j], th[j] = _div(1.0, 1.0, _fmax(ulo, 0.0), uhi)
+                chain = fa
+            elif op == ASIN or op == ACOS:
+                for j in range(n):
+                    ulo, uhi = lo[a, j], hi[a, j]
+                    lo[d, j], hi[d, j] = _asin(ulo, uhi) if op == ASIN else _acos(ulo, uhi)
+                    l1, h1 = _pow(_fmax(ulo, -1.0), _fmin(uhi, 1.0), 2)
+                    l1, h1 = _sub(1.0, 1.0, l1, h1)
+                    l2, h2 = _sqrt(l1, h1)
+                    one = 1.0 if op == ASIN else -1.0
+                    tl[j], th[j] = _div(one, one, l2, h2)
+                chain = fa
+            elif op == ATAN:
+                for j in range(n):
+                    ulo, uhi = lo[a, j], hi[a, j]
+                    lo[d, j], hi[d, j] = _atan(ulo, uhi)
+                    l1, h1 = _pow(ulo, uhi, 2)
+                    l1, h1 = _add(1.0, 1.0, l1, h1)
+                    tl[j], th[j] = _div(1.0, 1.0, l1, h1)
+                chain = fa
+            elif op == ATAN2:
+                for j in range(n):
+                    ylo, yhi, xlo, xhi = lo[a, j], hi[a, j], lo[b, j], hi[b, j]
+                    lo[d, j], hi[d, j] = _atan2(ylo, yhi, xlo, xhi)
+                    if fa or fb:
+                        cut = _atan2_cut(ylo, yhi, xlo, xhi)
+                        l1, h1 = _pow(xlo, xhi, 2)
+                        l2, h2 = _pow(ylo, yhi, 2)
+                        rlo, rhi = _add(l1, h1, l2, h2)
                         for i in range(ng):
-                            out_glo[q, start + j, i], out_ghi[q, start + j, i] = glo[s, i, j], ghi[s, i, j]
-        out_flags = np.zeros(n_out, dtype=np.bool_)
+                            if fa and fb:
+                                n1l, n1h = _mul(xlo, xhi, glo[a, i, j], ghi[a, i, j])
+                                n2l, n2h = _mul(ylo, yhi, glo[b, i, j], ghi[b, i, j])
+                                nl, nh = _sub(n1l, n1h, n2l, n2h)
+                            elif fa:
+                                nl, nh = _mul(xlo, xhi, glo[a, i, j], ghi[a, i, j])
+                            else:
+                                n2l, n2h = _mul(ylo, yhi, glo[b, i, j], ghi[b, i, j])
+                                nl, nh = -n2h, -n2l
+                            gl, gh = _div(nl, nh, rlo, rhi)
+                            glo[d, i, j], ghi[d, i, j] = (-inf, inf) if cut else (gl, gh)
+            if chain:
+                for i in range(ng):
+                    for j in range(n):
+                        glo[d, i, j], ghi[d, i, j] = _mul(tl[j], th[j], glo[a, i, j], ghi[a, i, j])
         for q in range(n_out):
-            out_flags[q] = flag[outputs[q]]
-        return out_lo, out_hi, out_glo, out_ghi, out_flags
+            s = outputs[q]
+            for j in range(n):
+                out_lo[q, start + j], out_hi[q, start + j] = lo[s, j], hi[s, j]
+                if flag[s]:
+                    for i in range(ng):
+                        out_glo[q, start + j, i], out_ghi[q, start + j, i] = glo[s, i, j], ghi[s, i, j]
+    out_flags = np.zeros(n_out, dtype=np.bool_)
+    for q in range(n_out):
+        out_flags[q] = flag[outputs[q]]
+    return out_lo, out_hi, out_glo, out_ghi, out_flags
 
 
 
 # the prover's multiplier search, box by box (float heuristics: the rigorous side checks the mu) ---
 from .prover import BACKOFF_STEPS, GOLDEN_STEPS  # noqa: E402 (the prover imports this module lazily)
+
 
 @_jit()
 def _objective(mu, lam, beta, c0, shell, envelope):
