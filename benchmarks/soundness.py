@@ -16,7 +16,7 @@ so ``--first-model K`` starts a piece at model K, ``--save FILE`` appends every 
 JSON line (a rerun with the same file skips the models already in it: an interrupted piece loses
 nothing), and ``--report FILE`` prints the table of everything saved there so far. Each saved model
 records the commit and the evaluator (``GEBC_KERNEL``: ``numba`` puts every box on the compiled
-kernel of gebc.kernel, ``auto`` only after a worker's first 20,000).
+kernel of gebc.kernel, ``auto`` only after a worker's first 20,000 box evaluations).
 
     python benchmarks/soundness.py --regions 10000 --first-model 500 --save soundness-seed1.jsonl --seed 1
     python benchmarks/soundness.py --report soundness-seed1.jsonl soundness-seed2.jsonl

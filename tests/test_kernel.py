@@ -83,7 +83,7 @@ def test_unary_operations_contain_the_reference(name):
     rng = np.random.default_rng(sum(map(ord, name)))
     lo, hi = draw(rng, 1500)
     x = Interval(lo, hi)
-    (fast,) = _lowered(fn, 1).intervals([x])
+    (fast,) = _lowered(fn, 1).run([x])
     with np.errstate(all="ignore"):
         assert_contains(fast, ref(x), what=name)
 
@@ -93,11 +93,11 @@ def test_binary_operations_contain_the_reference(name):
     fn, ref = BINARY[name]
     rng = np.random.default_rng(sum(map(ord, name)))
     a, b = Interval(*rand_intervals(rng, 3000)), Interval(*rand_intervals(rng, 3000))
-    (fast,) = _lowered(fn, 2).intervals([a, b])
+    (fast,) = _lowered(fn, 2).run([a, b])
     with np.errstate(all="ignore"):
         assert_contains(fast, ref(a, b), what=name)
     # a scalar operand (constants of the programs are points): broadcast
-    (fast,) = _lowered(lambda ns, v: [fn(ns, [v[0], 0.3])[0]], 1).intervals([a])
+    (fast,) = _lowered(lambda ns, v: [fn(ns, [v[0], 0.3])[0]], 1).run([a])
     with np.errstate(all="ignore"):
         assert_contains(fast, ref(a, I.const(0.3)), what=name + " with a constant")
 
@@ -106,7 +106,7 @@ def test_atan2_contains_the_reference():
     rng = np.random.default_rng(11)
     xl, xh, yl, yh = _atan2_boxes(rng)
     y, x = Interval(yl, yh), Interval(xl, xh)
-    (fast,) = _lowered(lambda ns, v: [ns.atan2(v[0], v[1])], 2).intervals([y, x])
+    (fast,) = _lowered(lambda ns, v: [ns.atan2(v[0], v[1])], 2).run([y, x])
     assert_contains(fast, I.atan2(y, x), what="atan2")
 
 
@@ -115,10 +115,10 @@ def test_nan_and_entire_inputs_give_no_information():
     a = Interval(np.array([nan, 0.0, -inf, 1.0]), np.array([1.0, nan, inf, 2.0]))
     b = Interval(np.array([1.0, 1.0, 1.0, -1.0]), np.array([2.0, 2.0, 2.0, 1.0]))
     for fn, ref in [(lambda ns, v: [v[0] * v[1]], I.mul), (lambda ns, v: [v[0] / v[1]], I.div), (lambda ns, v: [v[0] + v[1]], I.add)]:
-        (fast,) = _lowered(fn, 2).intervals([a, b])
+        (fast,) = _lowered(fn, 2).run([a, b])
         with np.errstate(all="ignore"):
             assert_contains(fast, ref(a, b))
-    (q,) = _lowered(lambda ns, v: [v[0] / v[1]], 2).intervals([b, b])
+    (q,) = _lowered(lambda ns, v: [v[0] / v[1]], 2).run([b, b])
     assert q.lo[3] == -np.inf and q.hi[3] == np.inf  # a divisor containing 0: the entire line
 
 
@@ -147,7 +147,7 @@ def test_gradient_rules_contain_the_reference(case):
     fn = GRADIENT_CASES[case]
     rng = np.random.default_rng(sum(map(ord, case)))
     inputs = _gradient_inputs(rng, 2000)
-    fast = _lowered(fn, 3).gradients(inputs)
+    fast = _lowered(fn, 3).run(inputs)
     with np.errstate(all="ignore"):
         ref = _reference(fn, inputs)
     for k, (f, r) in enumerate(zip(fast, ref)):
@@ -156,7 +156,7 @@ def test_gradient_rules_contain_the_reference(case):
         assert_contains(f.grad, r.grad, ulps=64, what=f"{case}[{k}] gradient")
     # a mix of Gradient and plain Interval inputs (only some variables carry a gradient)
     mixed = [inputs[0], inputs[1].value, inputs[2]]
-    fast = _lowered(fn, 3).gradients(mixed)
+    fast = _lowered(fn, 3).run(mixed)
     with np.errstate(all="ignore"):
         ref = _reference(fn, mixed)
     for k, (f, r) in enumerate(zip(fast, ref)):
@@ -179,7 +179,7 @@ def test_values_and_derivatives_against_mpmath(case):
     fn = GRADIENT_CASES[case]
     rng = np.random.default_rng(7 + sum(map(ord, case)))
     inputs = _gradient_inputs(rng, 60)
-    fast = _lowered(fn, 3).gradients(inputs)
+    fast = _lowered(fn, 3).run(inputs)
     lo = np.column_stack([x.value.lo for x in inputs])
     hi = np.column_stack([x.value.hi for x in inputs])
     with mpmath.workdps(40):
@@ -231,7 +231,7 @@ def test_example_conditions_contain_the_reference(example, controller, condition
     lo, hi = c - w / 2, c + w / 2
     program = compiled.coefficient_program
     with np.errstate(all="ignore"):
-        fast = _lowered(program.interpret, 3).gradients(G.Gradient.variables(lo, hi))
+        fast = _lowered(program.interpret, 3).run(G.Gradient.variables(lo, hi))
         ref = program.interpret(G, G.Gradient.variables(lo, hi))
         for k, (f, r) in enumerate(zip(fast, ref)):
             rv = r.value if isinstance(r, Gradient) else r
@@ -241,11 +241,11 @@ def test_example_conditions_contain_the_reference(example, controller, condition
         mu = Interval(-10.0 ** rng.uniform(-2, 2, m))
         boxes = [r if isinstance(r, Gradient) else Gradient(r, Interval(np.zeros((m, 3)))) for r in ref]
         dual = _lowered(lambda ns, v: compiled._dual(v[:10], v[10]), 11)
-        for f, r in zip(dual.gradients([*boxes, mu]), compiled._dual(boxes, mu)):
+        for f, r in zip(dual.run([*boxes, mu]), compiled._dual(boxes, mu)):
             assert_contains(f.value, r.value, 64, "dual")
             assert_contains(f.grad, r.grad, 1024, "dual gradient")
         probes = np.column_stack([c, rng.normal(0, 1.5, (m, 3))])
-        (fast_point,) = _lowered(compiled.point_program.interpret, 6).intervals([Interval(probes[:, i]) for i in range(6)])
+        (fast_point,) = _lowered(compiled.point_program.interpret, 6).run([Interval(probes[:, i]) for i in range(6)])
         (ref_point,) = compiled.point_program.interpret(I, [Interval(probes[:, i]) for i in range(6)])
         assert_contains(fast_point, ref_point, 64, "point program")
 

@@ -140,9 +140,9 @@ class Program:
         return [values[i] for i in self._outputs]
 
 
-
-#: boxes a process evaluates on numpy before it loads the compiled kernel (~0.6 s to import numba
-#: and read the cached machine code: a quick query never pays it, an envelope does at once)
+#: box evaluations a process does on numpy before it loads the compiled kernel (~0.6 s to import
+#: numba and read the cached machine code: a quick query never pays it, an envelope does at once;
+#: the prover evaluates each box 3-5 times: coefficients, centres, dual, probe)
 KERNEL_AFTER_BOXES = 20_000
 _boxes_seen = 0
 
@@ -150,7 +150,7 @@ _boxes_seen = 0
 def kernel_module(load: bool = False) -> Any:
     """:mod:`gebc.kernel` if it is in use in this process (``load``: load it now), else None.
 
-    ``GEBC_KERNEL``: ``auto`` (default: load after :data:`KERNEL_AFTER_BOXES` boxes),
+    ``GEBC_KERNEL``: ``auto`` (default: load after :data:`KERNEL_AFTER_BOXES` box evaluations),
     ``numba`` (from the first box), ``numpy`` (never: the reference evaluator only)."""
     mode = os.environ.get("GEBC_KERNEL", "auto")
     if mode == "numpy":
@@ -185,29 +185,23 @@ def kernel_run(owner: Any, function: Any, n_inputs: int, ns: Any, inputs: Sequen
         return None
     kernel = kernel_module()
     if kernel is None:
-        if os.environ.get("GEBC_KERNEL", "auto") != "auto":
+        if os.environ.get("GEBC_KERNEL", "auto") != "auto":  # numpy, or numba missing
             return None
-        first = inputs[0] if inputs else None
-        first = getattr(first, "value", first)
+        first = getattr(inputs[0], "value", inputs[0]) if inputs else None
         _boxes_seen += len(first.lo) if isinstance(first, intervals.Interval) and first.lo.ndim == 1 else 0
         if _boxes_seen < KERNEL_AFTER_BOXES:
             return None
         warm_kernel(lambda text: print(text, file=sys.stderr))
         if (kernel := kernel_module()) is None:
             return None
+    if not all(isinstance(x, (gradients.Gradient, intervals.Interval)) for x in inputs):
+        return None
     lowered = owner.__dict__.get("_lowered", None)
     if lowered is None:
-        lowered = kernel.lower(function, n_inputs) or False
-        owner.__dict__["_lowered"] = lowered
+        lowered = owner.__dict__["_lowered"] = kernel.lower(function, n_inputs) or False
     if lowered is False:
         return None
     try:
-        if ns is gradients and any(isinstance(x, gradients.Gradient) for x in inputs):
-            if not all(isinstance(x, (gradients.Gradient, intervals.Interval)) for x in inputs):
-                return None
-            return lowered.gradients(inputs)
-        if not all(isinstance(x, intervals.Interval) for x in inputs):
-            return None
-        return lowered.intervals(inputs)
+        return lowered.run(inputs)
     except kernel.Untraceable:
         return None

@@ -47,7 +47,7 @@ class Untraceable(ValueError):
 class _Recorder:
     def __init__(self, n_inputs: int):
         self.n_slots = n_inputs
-        self.code: list[tuple[int, int, int, int]] = []
+        self.code: list[tuple[int, int, int, int, int]] = []  # (opcode, destination, a, b, integer power)
         self.consts: list[tuple[float, float]] = []
 
     def emit(self, op: int, a: int = -1, b: int = -1, n: int = 0, const: tuple[float, float] = (0.0, 0.0)) -> "Tracer":
@@ -71,6 +71,11 @@ class _Recorder:
         return self.constant(x).slot
 
 
+def _operator(op: int, reflected: bool = False) -> Callable:
+    """A binary operator of :class:`Tracer` (``reflected``: the Tracer is the right operand)."""
+    return (lambda self, o: self._binary(op, o, self)) if reflected else (lambda self, o: self._binary(op, self, o))
+
+
 class Tracer:
     """A value of a traced program: operators record instructions (semantics: gebc.intervals)."""
 
@@ -85,29 +90,10 @@ class Tracer:
         r = self.recorder
         return r.emit(op, r.slot(a), r.slot(b))
 
-    def __add__(self, o):
-        return self._binary(ADD, self, o)
-
-    def __radd__(self, o):
-        return self._binary(ADD, o, self)
-
-    def __sub__(self, o):
-        return self._binary(SUB, self, o)
-
-    def __rsub__(self, o):
-        return self._binary(SUB, o, self)
-
-    def __mul__(self, o):
-        return self._binary(MUL, self, o)
-
-    def __rmul__(self, o):
-        return self._binary(MUL, o, self)
-
-    def __truediv__(self, o):
-        return self._binary(DIV, self, o)
-
-    def __rtruediv__(self, o):
-        return self._binary(DIV, o, self)
+    __add__, __radd__ = _operator(ADD), _operator(ADD, reflected=True)
+    __sub__, __rsub__ = _operator(SUB), _operator(SUB, reflected=True)
+    __mul__, __rmul__ = _operator(MUL), _operator(MUL, reflected=True)
+    __truediv__, __rtruediv__ = _operator(DIV), _operator(DIV, reflected=True)
 
     def __neg__(self):
         return self.recorder.emit(NEG, self.slot)
@@ -157,24 +143,14 @@ class Lowered:
         self.consts = np.array(rec.consts, dtype=np.float64).reshape(-1, 2)
         self.outputs = np.array([rec.slot(o) for o in outputs], dtype=np.int64)
 
-    def intervals(self, inputs: Sequence[Interval]) -> list[Interval]:
-        """Run over intervals (any mix of batch (m,) and scalar inputs)."""
-        m = _batch(inputs)
-        lo = np.stack([np.broadcast_to(x.lo, (m,)) for x in inputs])
-        hi = np.stack([np.broadcast_to(x.hi, (m,)) for x in inputs])
-        empty = np.zeros((len(inputs), m, 0))
-        flags = np.zeros(len(inputs), dtype=np.bool_)
-        olo, ohi, _, _, _ = _interpreter(self.code, self.consts, self.n_slots, self.outputs, lo, hi, empty, empty, flags)
-        return [_interval(olo[k], ohi[k]) for k in range(len(self.outputs))]
-
-    def gradients(self, inputs: Sequence[Any]) -> list[Any]:
-        """Run over Gradients (values (m,), gradients (m, n)) and Intervals; outputs without a
-        gradient come back as Intervals, as :mod:`gebc.gradients` gives them."""
+    def run(self, inputs: Sequence[Any]) -> list[Any]:
+        """Run over Intervals and Gradients (values (m,), gradients (m, n); scalars broadcast):
+        outputs without a gradient come back as Intervals, as :mod:`gebc.gradients` gives them."""
         from .gradients import Gradient
 
         vals = [x.value if isinstance(x, Gradient) else x for x in inputs]
         m = _batch(vals)
-        n = next(x.nvars for x in inputs if isinstance(x, Gradient))
+        n = next((x.nvars for x in inputs if isinstance(x, Gradient)), 0)
         lo = np.stack([np.broadcast_to(x.lo, (m,)) for x in vals])
         hi = np.stack([np.broadcast_to(x.hi, (m,)) for x in vals])
         zero = np.zeros((m, n))
@@ -567,12 +543,10 @@ def _interpreter(code, consts, n_slots, outputs, in_lo, in_hi, in_glo, in_ghi, i
             elif op == SIN or op == COS:
                 for j in range(n):
                     ulo, uhi = lo[a, j], hi[a, j]
-                    slo, shi = _trig(ulo, uhi, True)
-                    clo, chi = _trig(ulo, uhi, False)
-                    if op == SIN:
-                        lo[d, j], hi[d, j], tl[j], th[j] = slo, shi, clo, chi
-                    else:
-                        lo[d, j], hi[d, j], tl[j], th[j] = clo, chi, -shi, -slo
+                    lo[d, j], hi[d, j] = _trig(ulo, uhi, op == SIN)
+                    if fa:  # d sin = cos, d cos = -sin
+                        tlo, thi = _trig(ulo, uhi, op == COS)
+                        tl[j], th[j] = (tlo, thi) if op == SIN else (-thi, -tlo)
                 chain = fa
             elif op == EXP:
                 for j in range(n):
@@ -583,25 +557,28 @@ def _interpreter(code, consts, n_slots, outputs, in_lo, in_hi, in_glo, in_ghi, i
                 for j in range(n):
                     ulo, uhi = lo[a, j], hi[a, j]
                     lo[d, j], hi[d, j] = _log(ulo, uhi)
-                    tl[j], th[j] = _div(1.0, 1.0, _fmax(ulo, 0.0), uhi)
+                    if fa:
+                        tl[j], th[j] = _div(1.0, 1.0, _fmax(ulo, 0.0), uhi)
                 chain = fa
             elif op == ASIN or op == ACOS:
                 for j in range(n):
                     ulo, uhi = lo[a, j], hi[a, j]
                     lo[d, j], hi[d, j] = _asin(ulo, uhi) if op == ASIN else _acos(ulo, uhi)
-                    l1, h1 = _pow(_fmax(ulo, -1.0), _fmin(uhi, 1.0), 2)
-                    l1, h1 = _sub(1.0, 1.0, l1, h1)
-                    l2, h2 = _sqrt(l1, h1)
-                    one = 1.0 if op == ASIN else -1.0
-                    tl[j], th[j] = _div(one, one, l2, h2)
+                    if fa:
+                        l1, h1 = _pow(_fmax(ulo, -1.0), _fmin(uhi, 1.0), 2)
+                        l1, h1 = _sub(1.0, 1.0, l1, h1)
+                        l2, h2 = _sqrt(l1, h1)
+                        one = 1.0 if op == ASIN else -1.0
+                        tl[j], th[j] = _div(one, one, l2, h2)
                 chain = fa
             elif op == ATAN:
                 for j in range(n):
                     ulo, uhi = lo[a, j], hi[a, j]
                     lo[d, j], hi[d, j] = _atan(ulo, uhi)
-                    l1, h1 = _pow(ulo, uhi, 2)
-                    l1, h1 = _add(1.0, 1.0, l1, h1)
-                    tl[j], th[j] = _div(1.0, 1.0, l1, h1)
+                    if fa:
+                        l1, h1 = _pow(ulo, uhi, 2)
+                        l1, h1 = _add(1.0, 1.0, l1, h1)
+                        tl[j], th[j] = _div(1.0, 1.0, l1, h1)
                 chain = fa
             elif op == ATAN2:
                 for j in range(n):
@@ -710,7 +687,7 @@ def warm() -> float:
 
     start = time.perf_counter()
     program = Lowered(lambda ns, v: [v[0] * v[1]], 2)
-    program.intervals([Interval(np.zeros(1)), Interval(np.ones(1))])
+    program.run([Interval(np.zeros(1)), Interval(np.ones(1))])
     one = np.ones((1, 3))
     multiplier_search(one, one, np.ones(1), np.ones(1), np.zeros(1), 1.0, False)
     return time.perf_counter() - start
