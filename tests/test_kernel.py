@@ -329,3 +329,14 @@ print(long.status, long.statistics.boxes > KERNEL_AFTER_BOXES, "gebc.kernel" in 
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["Verified", "True", "False", "Verified", "True", "True"]
+
+
+def test_an_unknown_evaluator_is_refused_by_name(monkeypatch):
+    """GEBC_KERNEL=fast: an error naming the variable and the choices, not a silent fallback."""
+    from gebc.errors import InputError
+    from gebc.evaluators import kernel_module
+
+    monkeypatch.setenv("GEBC_KERNEL", "fast")
+    with pytest.raises(InputError) as err:
+        kernel_module()
+    assert err.value.field == "GEBC_KERNEL" and "numba" in err.value.fix

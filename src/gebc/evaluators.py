@@ -147,12 +147,22 @@ KERNEL_AFTER_BOXES = 20_000
 _boxes_seen = 0
 
 
+def kernel_mode() -> str:
+    """``GEBC_KERNEL`` (default ``auto``), refused by name when it is none of the three."""
+    mode = os.environ.get("GEBC_KERNEL", "auto")
+    if mode not in ("auto", "numba", "numpy"):
+        from .errors import InputError
+
+        raise InputError("GEBC_KERNEL", f"unknown evaluator {mode!r}", "use auto (the default), numba or numpy")
+    return mode
+
+
 def kernel_module(load: bool = False) -> Any:
     """:mod:`gebc.kernel` if it is in use in this process (``load``: load it now), else None.
 
     ``GEBC_KERNEL``: ``auto`` (default: load after :data:`KERNEL_AFTER_BOXES` box evaluations),
     ``numba`` (from the first box), ``numpy`` (never: the reference evaluator only)."""
-    mode = os.environ.get("GEBC_KERNEL", "auto")
+    mode = kernel_mode()
     if mode == "numpy":
         return None
     module = sys.modules.get("gebc.kernel")
@@ -185,7 +195,7 @@ def kernel_run(owner: Any, function: Any, n_inputs: int, ns: Any, inputs: Sequen
         return None
     kernel = kernel_module()
     if kernel is None:
-        if os.environ.get("GEBC_KERNEL", "auto") != "auto":  # numpy, or numba missing
+        if kernel_mode() != "auto":  # numpy, or numba missing
             return None
         first = getattr(inputs[0], "value", inputs[0]) if inputs else None
         _boxes_seen += len(first.lo) if isinstance(first, intervals.Interval) and first.lo.ndim == 1 else 0
