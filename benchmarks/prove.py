@@ -4,8 +4,9 @@ For the paper's K1 and K2 in the three readings of MATH.md: the slice theta in [
 |Omega| up to just below and just above its certifiable limit (found first with the direct
 bracket), plus the reference region theta in [0, 0.05] x |Omega| <= 1.5 and the easy query of
 issue 11 (K1 of the reordered reading, theta in [0.30, 0.37], |Omega| <= 0.5); then the process
-wall time of ``gebc verify`` on that easy query (start-up, imports, compilation, proof: best of
-``--repeat``; the first run on a machine also fills the compiled-condition cache).
+wall time of ``gebc verify`` on that easy query (start-up, imports, compilation, proof) with a
+fresh compiled-condition cache: the first run, which compiles the condition (SymPy), and the best
+of ``--repeat`` later runs, which find it in the cache and never import SymPy.
 
     python benchmarks/prove.py [--kernel numba|numpy|auto] [--repeat 5]
 
@@ -19,6 +20,7 @@ import argparse
 import os
 import subprocess
 import sys
+import tempfile
 import time
 
 from gebc.conditions import Conditions
@@ -61,15 +63,16 @@ def main() -> None:
                 print(f"{reading:18} {ctrl.name:4} {desc:34} {str(proof.status):13} {proof.statistics.boxes:8d} {dt:8.3f}")
         sys.stdout.flush()
     command = ["gebc", "verify", os.path.join(EXAMPLES, "paper-gains-reordered.toml"), "--controller", "K1", "--theta", "0.30", "0.37", "--omega", "0", "0.5"]
-    walls = []
-    for _ in range(args.repeat):
-        t = time.perf_counter()
-        out = subprocess.run(command, capture_output=True, text=True, env={**os.environ, "GEBC_KERNEL": "auto"})
-        walls.append(time.perf_counter() - t)
+    with tempfile.TemporaryDirectory() as folder:  # a fresh disk cache: the first run compiles, the others find it
+        env = {**os.environ, "GEBC_KERNEL": "auto", "GEBC_CACHE_DIR": folder}
+        walls = []
+        for _ in range(args.repeat + 1):
+            t = time.perf_counter()
+            out = subprocess.run(command, capture_output=True, text=True, env=env)
+            walls.append(time.perf_counter() - t)
     status = out.stdout.strip().splitlines()[-1] if out.stdout.strip() else out.stderr.strip()[-200:]
-    print(f"process: {' '.join(command[:2])} ... (easy query), exit {out.returncode}: wall {min(walls):.2f} s best of {args.repeat} "
-          f"(all: {', '.join(f'{w:.2f}' for w in walls)}); {status}")
-
+    print(f"process: {' '.join(command[:2])} ... (easy query), exit {out.returncode}: first run {walls[0]:.2f} s (compiles the condition, "
+          f"imports SymPy); cached: wall {min(walls[1:]):.2f} s best of {args.repeat} (all: {', '.join(f'{w:.2f}' for w in walls[1:])}); {status}")
 
 if __name__ == "__main__":
     main()

@@ -76,3 +76,82 @@ def test_a_damaged_entry_is_rebuilt_and_caching_can_be_off(scenario, cache_dir, 
         f.unlink()
     prover.compile_condition(Conditions(scenario.system, scenario.controllers[1], scenario.barrier))
     assert not list(cache_dir.glob("*"))
+
+
+def test_fingerprints_are_exact_and_refuse_what_they_cannot_name():
+    one = cache.fingerprint(EulerPD([1.0, 2.0, 3.0], [0.5, 0.5, 0.5]))
+    assert one == cache.fingerprint(EulerPD([1.0, 2.0, 3.0], [0.5, 0.5, 0.5]))
+    assert one != cache.fingerprint(EulerPD([1.0, 2.0, np.nextafter(3.0, 4.0)], [0.5, 0.5, 0.5]))  # one ulp
+    assert one != cache.fingerprint(EulerPD([1.0, 2.0, 3.0], [0.5, 0.5, 0.5], output="acceleration"))
+    assert cache.fingerprint(np.array([1.0, 2.0])) != cache.fingerprint(np.array([[1.0, 2.0]]))
+    assert cache.fingerprint([1, 2]) != cache.fingerprint((1, 2)) != cache.fingerprint([1.0, 2.0])
+    with pytest.raises(cache.Unfingerprintable):
+        cache.fingerprint(lambda R, W: W)  # a law written here: its source is not in the key
+    loop: list = []
+    loop.append(loop)
+    with pytest.raises(cache.Unfingerprintable):
+        cache.fingerprint(loop)
+
+
+def test_a_law_written_outside_gebc_is_compiled_uncached(scenario, cache_dir):
+    import sympy as sp
+
+    from gebc.controllers import Controller
+
+    law = Controller.from_function(lambda R, W: sp.Matrix([-W[0] - R[2, 1], -W[1] + R[2, 0], -W[2]]), output="acceleration", name="mine")
+    compiled = prover.compile_condition(Conditions(scenario.system, law, scenario.barrier))
+    assert isinstance(compiled, prover.QuadraticCondition)
+    assert not list(cache_dir.glob("*.pickle"))
+
+
+def test_the_source_digest_covers_every_module(tmp_path):
+    import shutil
+
+    package = tmp_path / "gebc"
+    shutil.copytree(os.path.dirname(cache.__file__), package, ignore=shutil.ignore_patterns("__pycache__"))
+    before = cache.source_digest(package, "1.13")
+    assert cache.source_digest(package, "1.14") != before
+    for name in ("conditions.py", "controllers.py", "model.py", "backends/__init__.py"):
+        path = package / name
+        text = path.read_bytes()
+        path.write_bytes(text + b"\n# edited\n")
+        assert cache.source_digest(package, "1.13") != before, name
+        path.write_bytes(text)
+    assert cache.source_digest(package, "1.13") == before
+
+
+def test_a_cached_condition_pickles_without_sympy_objects_and_reads_back_its_expressions(scenario, cache_dir):
+    import pickle
+
+    compiled = prover.compile_condition(Conditions(scenario.system, scenario.controllers[0], scenario.barrier))
+    kind, state = compiled.stored()
+    data = pickle.dumps((kind, state))
+    assert b"sympy" not in data  # no SymPy class referenced: unpickling does not import it
+    again = prover.CompiledCondition.restored(pickle.loads(data), compiled.conditions, compiled.chart)
+    assert again.expression == compiled.expression
+    assert again.coefficient_program.expressions == compiled.coefficient_program.expressions
+    assert again.point_program.variables == compiled.point_program.variables
+    np.testing.assert_array_equal(_values(again), _values(compiled))
+    generic = prover.GenericCondition(compiled.conditions, "y2")
+    again = prover.CompiledCondition.restored(pickle.loads(pickle.dumps(generic.stored())), generic.conditions, generic.chart)
+    assert isinstance(again, prover.GenericCondition) and again.expression == generic.expression
+    x = np.array([[0.3, 1.0, 0.5, 0.7, 2.0, -1.0]])
+    assert again.enclose_points(x).lo == generic.enclose_points(x).lo
+
+
+def test_gebc_verify_on_a_cached_scenario_never_imports_sympy(tmp_path):
+    import subprocess
+    import sys
+
+    env = {**os.environ, "GEBC_CACHE_DIR": str(tmp_path), "GEBC_KERNEL": "numpy"}
+    script = ("import sys\n"
+              "from gebc.cli import app\n"
+              "sys.argv = ['gebc', 'verify', sys.argv[1], '--controller', 'K1', '--theta', '0.30', '0.37', '--omega', '0', '0.5']\n"
+              "try:\n    app()\nexcept SystemExit as e:\n    code = e.code\n"
+              "print('sympy loaded:', 'sympy.core' in sys.modules, 'exit', code)\n")
+    toml = os.path.join(EXAMPLES, "paper-gains-reordered.toml")
+    first = subprocess.run([sys.executable, "-c", script, toml], env=env, capture_output=True, text=True, check=True).stdout
+    second = subprocess.run([sys.executable, "-c", script, toml], env=env, capture_output=True, text=True, check=True).stdout
+    assert "Verified" in first and "sympy loaded: True exit 0" in first  # compiled: SymPy was needed
+    assert "Verified" in second and "sympy loaded: False exit 0" in second
+    assert first.split("(")[0] == second.split("(")[0]

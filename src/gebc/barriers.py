@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from typing import Callable, ClassVar, Sequence
 
 import numpy as np
-import sympy as sp
+from .lazy import sympy as sp
 
 from .errors import InputError
 from .model import GebcGains, RootChoice, check_gains, exact, finite_number, finite_vector

@@ -8,10 +8,10 @@ closed form, so the conditions are functions of the state (theta, xi, Omega) onl
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cached_property
-from typing import TYPE_CHECKING, Literal
+from functools import cache, cached_property
+from typing import TYPE_CHECKING, Any, Literal
 
-import sympy as sp
+from .lazy import sympy as sp
 
 from .controllers import Controller
 from .model import AttitudeSystem, Barrier
@@ -22,15 +22,28 @@ if TYPE_CHECKING:
 ConditionName = Literal["B", "Bdot", "Bddot", "y1", "y2"]
 CONDITION_NAMES: tuple[str, ...] = ("B", "Bdot", "Bddot", "y1", "y2")
 
-THETA = sp.Symbol("theta", real=True)
-XI = sp.Matrix(sp.symbols("xi1:4", real=True))
-OMEGA = sp.Matrix(sp.symbols("w1:4", real=True))
-#: The state variables of the symbolic conditions, in order.
-STATE_SYMBOLS: tuple[sp.Symbol, ...] = (THETA, *XI, *OMEGA)
-#: A free command (the safety filter's decision variable), in the units of ``output``.
-COMMAND = sp.Matrix(sp.symbols("u1:4", real=True))
-#: An explicit disturbance ``d = J^-1 Delta`` (rad/s^2), used instead of the worst case.
-DISTURBANCE = sp.Matrix(sp.symbols("d1:4", real=True))
+#: The symbols of the conditions, built at first use (PEP 562 ``__getattr__`` below) so that
+#: importing this module does not import SymPy: ``THETA``, ``XI`` and ``OMEGA`` (the state),
+#: ``STATE_SYMBOLS`` (its variables in order), ``COMMAND`` (a free command, the safety filter's
+#: decision variable, in the units of ``output``), ``DISTURBANCE`` (an explicit disturbance
+#: ``d = J^-1 Delta`` in rad/s^2, used instead of the worst case).
+SYMBOL_NAMES: tuple[str, ...] = ("THETA", "XI", "OMEGA", "STATE_SYMBOLS", "COMMAND", "DISTURBANCE")
+
+
+@cache
+def symbol_table() -> dict[str, Any]:
+    """The objects named by :data:`SYMBOL_NAMES` (one set per process)."""
+    theta = sp.Symbol("theta", real=True)
+    xi = sp.Matrix(sp.symbols("xi1:4", real=True))
+    omega = sp.Matrix(sp.symbols("w1:4", real=True))
+    return {"THETA": theta, "XI": xi, "OMEGA": omega, "STATE_SYMBOLS": (theta, *xi, *omega),
+            "COMMAND": sp.Matrix(sp.symbols("u1:4", real=True)), "DISTURBANCE": sp.Matrix(sp.symbols("d1:4", real=True))}
+
+
+def __getattr__(name: str) -> Any:
+    if name in SYMBOL_NAMES:
+        return symbol_table()[name]
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def hat(v: sp.Matrix) -> sp.Matrix:
@@ -119,6 +132,7 @@ class Conditions:
         from .barriers import R_SYMBOLS
 
         B = sp.sympify(self.barrier.expression(R_SYMBOLS))
+        OMEGA = symbol_table()["OMEGA"]
         Rdot = R_SYMBOLS * hat(OMEGA)
         entries = [(i, j) for i in range(3) for j in range(3)]
         Bdot = sp.expand(sum((sp.diff(B, R_SYMBOLS[i, j]) * Rdot[i, j] for i, j in entries), sp.Integer(0)))
@@ -135,6 +149,7 @@ class Conditions:
         from .barriers import R_SYMBOLS
 
         B_R, g_R, K_R = self.barrier_calculus
+        OMEGA = symbol_table()["OMEGA"]
         at_R = {R_SYMBOLS[i, j]: R[i, j] for i in range(3) for j in range(3)}
         at_state = {**at_R, **{w: Omega[k] for k, w in enumerate(OMEGA)}}
         B = B_R.subs(at_R, simultaneous=True)
@@ -152,6 +167,7 @@ class Conditions:
 
     @cached_property
     def _state(self) -> dict[str, sp.Expr]:
+        THETA, XI, OMEGA = (symbol_table()[k] for k in ("THETA", "XI", "OMEGA"))
         return self.expressions(THETA, XI, OMEGA, sum(w**2 for w in OMEGA))
 
     def __getitem__(self, name: str) -> sp.Expr:
@@ -166,6 +182,7 @@ class Conditions:
         ``output`` gives the units of ``u`` (``"torque"`` or ``"acceleration"``; default the
         controller's). Raises if y2 is not affine in ``u``, which the dynamics rule out.
         """
+        THETA, XI, OMEGA, COMMAND = (symbol_table()[k] for k in ("THETA", "XI", "OMEGA", "COMMAND"))
         y2 = self.expressions(THETA, XI, OMEGA, sum(w**2 for w in OMEGA), command=COMMAND, output=output)["y2"]
         b = sp.Matrix([sp.diff(y2, u) for u in COMMAND])
         if any(sp.diff(bi, u) != 0 for bi in b for u in COMMAND):
@@ -224,7 +241,7 @@ class Conditions:
     def gradient(self) -> sp.Matrix:
         """``g`` with ``Bdot = g . Omega`` (body-frame gradient of B): the direction the
         worst-case disturbance pushes against."""
-        return sp.Matrix([sp.diff(self["Bdot"], w) for w in OMEGA])
+        return sp.Matrix([sp.diff(self["Bdot"], w) for w in symbol_table()["OMEGA"]])
 
     @property
     def y2(self) -> sp.Expr:

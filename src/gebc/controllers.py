@@ -9,16 +9,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import Callable, Literal, Sequence
+from typing import TYPE_CHECKING, Callable, Literal, Sequence
 
 import numpy as np
-import sympy as sp
+from .lazy import sympy as sp
 
 from .errors import InputError
 from .model import exact, finite_number, finite_vector
 
 Output = Literal["torque", "acceleration"]
-Law = Callable[[sp.Matrix, sp.Matrix], sp.Matrix]
+if TYPE_CHECKING:
+    Law = Callable[[sp.Matrix, sp.Matrix], sp.Matrix]  # a control law u(R, Omega) over SymPy matrices
 
 #: The paper's gain lists, in its printed order {kd1, kd2, kd3, kp1, kp2, kp3}.
 PAPER_GAINS: dict[str, tuple[float, ...]] = {
@@ -98,9 +99,9 @@ def _gain_vector(value: object, name: str) -> tuple[float, ...]:
 def EulerPD(kp: Sequence[float], kd: Sequence[float], *, output: Output = "torque", name: str = "EulerPD") -> Controller:
     """The paper's law ``u_i = kd_i (kp_i (0 - angle_i) - omega_i)`` on ZYX Euler angles."""
     kp_v, kd_v = _gain_vector(kp, f"controller '{name}'.kp"), _gain_vector(kd, f"controller '{name}'.kd")
-    kp_e, kd_e = [exact(k) for k in kp_v], [exact(k) for k in kd_v]
 
     def law(R: sp.Matrix, Omega: sp.Matrix) -> sp.Matrix:
+        kp_e, kd_e = [exact(k) for k in kp_v], [exact(k) for k in kd_v]  # exact gains, built with the law (SymPy on first use)
         angles = euler_zyx_symbolic(R)
         return sp.Matrix([kd_e[i] * (-kp_e[i] * angles[i] - Omega[i]) for i in range(3)])
 
@@ -130,22 +131,22 @@ def GeometricPD(kR: Sequence[float] | float, kW: Sequence[float] | float, *, J: 
     With ``output="acceleration"`` the law is ``u = -kR e_R - kW Omega`` (no gyroscopic term).
     """
     kR_v, kW_v = _gain_vector(kR, f"controller '{name}'.kR"), _gain_vector(kW, f"controller '{name}'.kW")
-    kR_e, kW_e = [exact(k) for k in kR_v], [exact(k) for k in kW_v]
     if output == "torque":
         if J is None:
             raise InputError(f"controller '{name}'.J", "a torque geometric PD needs the inertia for Omega x J Omega", "pass J (the system's inertia)")
         Jm = np.asarray(J, dtype=float)
         if Jm.shape == (3,):
             Jm = np.diag(Jm)
-        J_e = sp.Matrix(3, 3, lambda i, j: exact(finite_number(Jm[i, j], f"controller '{name}'.J")))
+        J_v: tuple[float, ...] | None = tuple(finite_number(Jm[i, j], f"controller '{name}'.J") for i in range(3) for j in range(3))
     else:
-        J_e = None
+        J_v = None
 
     def law(R: sp.Matrix, Omega: sp.Matrix) -> sp.Matrix:
+        kR_e, kW_e = [exact(k) for k in kR_v], [exact(k) for k in kW_v]  # exact values, built with the law (SymPy on first use)
         eR = attitude_error_vector(R)
         u = sp.Matrix([-kR_e[i] * eR[i] - kW_e[i] * Omega[i] for i in range(3)])
-        if J_e is not None:
-            u += Omega.cross(J_e * Omega)
+        if J_v is not None:
+            u += Omega.cross(sp.Matrix(3, 3, [exact(x) for x in J_v]) * Omega)
         return u
 
     return Controller(name=name, output=output, law=law, parameters={"type": "geometric_pd", "kR": list(kR_v), "kW": list(kW_v)})

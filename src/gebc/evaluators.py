@@ -10,17 +10,27 @@ reading the same definition.
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 import types
+from fractions import Fraction
 from typing import Any, Callable, Sequence
 
 import numpy as np
-import sympy as sp
+from .lazy import sympy as sp
+
+def _float(value: Any) -> float:
+    """A constant as a float; beyond the float range, +-inf (as numpy's arithmetic would give)."""
+    try:
+        return float(value)
+    except OverflowError:
+        return math.inf if value > 0 else -math.inf
+
 
 #: Float namespace (numpy): the non-rigorous evaluator, for sampling and simulation.
 FLOATS = types.SimpleNamespace(
-    const=lambda v: float(v),
+    const=_float,
     PI=np.pi,
     sin=np.sin,
     cos=np.cos,
@@ -34,17 +44,8 @@ FLOATS = types.SimpleNamespace(
     log=np.log,
 )
 
-_FUNCTIONS = {
-    sp.sin: "sin",
-    sp.cos: "cos",
-    sp.Abs: "abs_",
-    sp.asin: "asin",
-    sp.acos: "acos",
-    sp.atan: "atan",
-    sp.atan2: "atan2",
-    sp.exp: "exp",
-    sp.log: "log",
-}
+#: SymPy function (by its name in ``sympy``) -> the namespace's function
+_FUNCTIONS = {"sin": "sin", "cos": "cos", "Abs": "abs_", "asin": "asin", "acos": "acos", "atan": "atan", "atan2": "atan2", "exp": "exp", "log": "log"}
 
 
 class UnsupportedExpression(ValueError):
@@ -52,26 +53,56 @@ class UnsupportedExpression(ValueError):
 
 
 class Program:
-    """A list of SymPy expressions over ``variables``, compiled to instructions."""
+    """A list of SymPy expressions over ``variables``, compiled to instructions.
+
+    Constants are stored exactly (``fractions.Fraction``; pi as its own instruction), so the
+    instructions hold no SymPy object: a pickled program (the disk cache, a worker's job) keeps
+    its expressions and variables as ``srepr`` text, parsed back only when they are read.
+    """
 
     def __init__(self, expressions: Sequence[sp.Expr], variables: Sequence[sp.Symbol]):
-        self.variables = tuple(variables)
-        self.expressions = tuple(sp.sympify(e) for e in expressions)
-        replacements, reduced = sp.cse(list(self.expressions), optimizations="basic")
-        self._slots: dict[sp.Basic, int] = {v: i for i, v in enumerate(self.variables)}
+        self._variables = tuple(variables)
+        self._expressions = tuple(sp.sympify(e) for e in expressions)
+        self._n_inputs = len(self._variables)
+        replacements, reduced = sp.cse(list(self._expressions), optimizations="basic")
+        self._slots: dict[sp.Basic, int] = {v: i for i, v in enumerate(self._variables)}
         self._code: list[tuple] = []
         for symbol, expr in replacements:
             self._slots[symbol] = self._emit(expr)
         self._outputs = [self._emit(e) for e in reduced]
+        del self._slots
+
+    @property
+    def variables(self) -> tuple[sp.Symbol, ...]:
+        if self._variables is None:
+            self._variables = tuple(sp.sympify(text) for text in self._text[0])
+        return self._variables
+
+    @property
+    def expressions(self) -> tuple[sp.Expr, ...]:
+        if self._expressions is None:
+            self._expressions = tuple(sp.sympify(text) for text in self._text[1])
+        return self._expressions
+
+    def __getstate__(self) -> dict:
+        if "_text" not in self.__dict__:
+            self._text = ([sp.srepr(v) for v in self._variables], [sp.srepr(e) for e in self._expressions])
+        return {k: v for k, v in self.__dict__.items() if k not in ("_variables", "_expressions")}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state, _variables=None, _expressions=None)
 
     def _emit(self, expr: sp.Basic) -> int:
         """Append instructions computing ``expr``; return its slot."""
         if expr in self._slots:
             return self._slots[expr]
         if isinstance(expr, sp.Symbol):
-            raise UnsupportedExpression(f"free symbol {expr} is not a variable {self.variables}")
-        if expr.is_Number or expr is sp.pi:
-            op: tuple = ("const", expr)
+            raise UnsupportedExpression(f"free symbol {expr} is not a variable {self._variables}")
+        if expr is sp.pi:
+            op: tuple = ("pi",)
+        elif expr.is_Rational or expr.is_Float:  # a Float's exact binary value
+            exact = sp.Rational(expr)
+            op = ("const", Fraction(int(exact.p), int(exact.q)))
         elif isinstance(expr, sp.Add):
             op = ("add", [self._emit(a) for a in expr.args])
         elif isinstance(expr, sp.Mul):
@@ -84,12 +115,12 @@ class Program:
                 op = ("sqrtpow", self._emit(base), int(exponent.p))
             else:
                 raise UnsupportedExpression(f"power {expr} with exponent {exponent}")
-        elif type(expr) in _FUNCTIONS or expr.func in _FUNCTIONS:
-            op = ("call", _FUNCTIONS[expr.func], [self._emit(a) for a in expr.args])
+        elif getattr(sp, expr.func.__name__, None) is expr.func and expr.func.__name__ in _FUNCTIONS:
+            op = ("call", _FUNCTIONS[expr.func.__name__], [self._emit(a) for a in expr.args])
         else:
             raise UnsupportedExpression(f"{expr.func.__name__} in {expr}")
         self._code.append(op)
-        slot = len(self.variables) + len(self._code) - 1
+        slot = self._n_inputs + len(self._code) - 1
         self._slots[expr] = slot
         return slot
 
@@ -102,20 +133,22 @@ class Program:
         Over ``gebc.intervals`` / ``gebc.gradients`` with a batch of boxes the compiled kernel
         runs (:mod:`gebc.kernel`: the same operations, enclosures at least as wide); anything else,
         and ``GEBC_KERNEL=numpy``, goes to :meth:`interpret`."""
-        if len(inputs) != len(self.variables):
-            raise ValueError(f"expected {len(self.variables)} inputs, got {len(inputs)}")
-        fast = kernel_run(self, self.interpret, len(self.variables), ns, inputs)
+        if len(inputs) != self._n_inputs:
+            raise ValueError(f"expected {self._n_inputs} inputs, got {len(inputs)}")
+        fast = kernel_run(self, self.interpret, self._n_inputs, ns, inputs)
         return self.interpret(ns, inputs) if fast is None else fast
 
     def interpret(self, ns: Any, inputs: Sequence[Any]) -> list[Any]:
         """The reference evaluator: the instructions one by one on ``ns``'s values."""
-        if len(inputs) != len(self.variables):
-            raise ValueError(f"expected {len(self.variables)} inputs, got {len(inputs)}")
+        if len(inputs) != self._n_inputs:
+            raise ValueError(f"expected {self._n_inputs} inputs, got {len(inputs)}")
         values: list[Any] = list(inputs)
         for op in self._code:
             kind = op[0]
             if kind == "const":
-                values.append(ns.PI if op[1] is sp.pi else ns.const(op[1]))
+                values.append(ns.const(op[1]))
+            elif kind == "pi":
+                values.append(ns.PI)
             elif kind == "add":
                 args = op[1]
                 acc = values[args[0]]

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
-import sympy as sp
+from .lazy import sympy as sp
 
 from . import gradients, intervals
 from .barriers import AttitudeCone, CustomBarrier, GeometricBarrier, KeepOut, Pointing, R_SYMBOLS, Tilt

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from typing import Literal, Sequence
 
 import numpy as np
-import sympy as sp
+from .lazy import sympy as sp
 
 from .errors import InputError
 

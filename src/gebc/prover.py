@@ -27,22 +27,47 @@ import math
 import time
 from dataclasses import dataclass, field
 from enum import Enum
+from functools import cache as memoize
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import sympy as sp
 
 from . import cache, gradients, intervals
-from .conditions import CONDITION_NAMES, Conditions
+from .conditions import CONDITION_NAMES
 from .errors import InputError
 from .evaluators import FLOATS, Program, kernel_module, kernel_run
 from .intervals import Interval
+from .lazy import sympy as sp
 from .model import finite_number
 
-_T, _P, _A = sp.symbols("theta polar azimuth", real=True)
-_R, _PW, _AW = sp.symbols("r polar_w azimuth_w", real=True)
-_W = sp.symbols("w1:4", real=True)
-#: The generic chart's variables, in order: theta, the direction of xi, r, the direction of Omega.
-GENERIC_VARIABLES: tuple[sp.Symbol, ...] = (_T, _P, _A, _R, _PW, _AW)
+if TYPE_CHECKING:
+    from .conditions import Conditions
+
+#: The charts' SymPy symbols, built at first use (PEP 562 ``__getattr__`` below: a proof whose
+#: compiled condition comes from the disk cache never imports SymPy): ``_T, _P, _A`` the box
+#: coordinates (theta, polar, azimuth), ``_R, _PW, _AW`` the size and direction of Omega, ``_W``
+#: its components, ``GENERIC_VARIABLES`` the generic chart's variables in order.
+CHART_SYMBOL_NAMES: tuple[str, ...] = ("_T", "_P", "_A", "_R", "_PW", "_AW", "_W", "GENERIC_VARIABLES")
+
+
+@memoize
+def chart_symbols() -> dict[str, Any]:
+    """The objects named by :data:`CHART_SYMBOL_NAMES` (one set per process)."""
+    t, p, a = sp.symbols("theta polar azimuth", real=True)
+    r, pw, aw = sp.symbols("r polar_w azimuth_w", real=True)
+    return {"_T": t, "_P": p, "_A": a, "_R": r, "_PW": pw, "_AW": aw, "_W": sp.symbols("w1:4", real=True),
+            "GENERIC_VARIABLES": (t, p, a, r, pw, aw)}
+
+
+def __getattr__(name: str) -> Any:
+    if name in CHART_SYMBOL_NAMES:
+        return chart_symbols()[name]
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def _box_symbols() -> tuple[Any, Any, Any]:
+    table = chart_symbols()
+    return table["_T"], table["_P"], table["_A"]
 
 
 class Status(str, Enum):
@@ -121,8 +146,8 @@ class Chart:
 
     def symbolic(self, conditions: Conditions, Omega: sp.Matrix, omega_sq: sp.Expr) -> dict[str, sp.Expr]:
         """The conditions over (c0, c1, c2) = (_T, _P, _A) and ``Omega``."""
-        xi = sp.Matrix(unit_vector(_P, _A, sp.sin, sp.cos))
-        return conditions.expressions(_T, xi, Omega, omega_sq)
+        t, p, a = _box_symbols()
+        return conditions.expressions(t, sp.Matrix(unit_vector(p, a, sp.sin, sp.cos)), Omega, omega_sq)
 
     def attitude(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(theta, xi) of the attitudes at chart points (..., >=3) (float; for reports)."""
@@ -133,7 +158,7 @@ class RotationChart(Chart):
     """A chart given by its rotation only: conditions from ``Conditions.at_rotation``."""
 
     def symbolic(self, conditions: Conditions, Omega: sp.Matrix, omega_sq: sp.Expr) -> dict[str, sp.Expr]:
-        R = sp.Matrix(self.rotation(_T, _P, _A, sp.sin, sp.cos))
+        R = sp.Matrix(self.rotation(*_box_symbols(), sp.sin, sp.cos))
         return conditions.at_rotation(R, Omega)
 
     def attitude(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -195,11 +220,45 @@ def _centres(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, Interval]:
 
 
 class CompiledCondition:
-    """Common interface of the two box coverings; see :func:`compile_condition`."""
+    """Common interface of the two box coverings; see :func:`compile_condition`.
+
+    Pickles without SymPy objects (the expression as ``srepr`` text, parsed back when read), and
+    :meth:`stored` / :meth:`restored` give the form the disk cache keeps (:mod:`gebc.cache`):
+    everything but the conditions and the chart, which the caller supplies again."""
 
     name: str
     dim: int
     point_program: Program  # the condition over evaluation coordinates (6 per state)
+    conditions: Conditions
+    chart: Chart
+    _expression: sp.Expr | None = None
+
+    @property
+    def expression(self) -> sp.Expr:
+        """The condition over the chart's variables (:attr:`variables`)."""
+        if self._expression is None:
+            self._expression = sp.sympify(self._expression_text)
+        return self._expression
+
+    @expression.setter
+    def expression(self, value: sp.Expr) -> None:
+        self._expression = value
+
+    def __getstate__(self) -> dict:
+        if "_expression_text" not in self.__dict__:
+            self._expression_text = sp.srepr(self._expression)
+        return {k: v for k, v in self.__dict__.items() if k != "_expression"}
+
+    def stored(self) -> tuple[type, dict]:
+        """What the disk cache keeps: the state without the conditions, the chart and traces."""
+        return type(self), {k: v for k, v in self.__getstate__().items() if k not in ("conditions", "chart", "_lowered")}
+
+    @staticmethod
+    def restored(stored: tuple[type, dict], conditions: Conditions, chart: Chart) -> "CompiledCondition":
+        kind, state = stored
+        compiled = kind.__new__(kind)
+        compiled.__dict__.update(state, conditions=conditions, chart=chart)
+        return compiled
 
     def values(self, points: np.ndarray) -> np.ndarray:
         """Float values at states (m, 6) in evaluation coordinates (not rigorous)."""
@@ -225,14 +284,19 @@ class GenericCondition(CompiledCondition):
         ``chart``: how the first three coordinates give the attitude (default the paper's)."""
         self.conditions, self.name, self.chart = conditions, name, chart
         self.coordinates = (*chart.coordinates, "r", "polar_w", "azimuth_w")
+        variables = chart_symbols()["GENERIC_VARIABLES"]
+        _R, _PW, _AW = variables[3:]
         if expression is None:
             w = sp.Matrix(unit_vector(_PW, _AW, sp.sin, sp.cos))
             expression = chart.symbolic(conditions, _R * w, _R**2)[name]
-        elif not expression.free_symbols <= set(GENERIC_VARIABLES):
-            raise ValueError(f"expression has symbols {sorted(map(str, expression.free_symbols - set(GENERIC_VARIABLES)))} outside the chart {GENERIC_VARIABLES}")
+        elif not expression.free_symbols <= set(variables):
+            raise ValueError(f"expression has symbols {sorted(map(str, expression.free_symbols - set(variables)))} outside the chart {variables}")
         self.expression = expression
-        self.variables = (_T, _P, _A, _R, _PW, _AW)
-        self.point_program = Program([self.expression], self.variables)
+        self.point_program = Program([expression], variables)
+
+    @property
+    def variables(self) -> tuple[sp.Symbol, ...]:
+        return chart_symbols()["GENERIC_VARIABLES"]
 
     def state(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         x = np.asarray(points, dtype=float)
@@ -275,7 +339,9 @@ GOLDEN_STEPS, BACKOFF_STEPS = 30, 20
 def quadratic_programs(expr: sp.Expr) -> tuple[Program, Program] | None:
     """The programs of a condition quadratic in Omega = (w1, w2, w3): its coefficients
     (M upper triangle, g, c0) over the attitude chart and the condition itself at a state; None
-    when ``expr`` is not quadratic in Omega. (Cached on disk by :mod:`gebc.cache`.)"""
+    when ``expr`` is not quadratic in Omega."""
+    _T, _P, _A = _box_symbols()
+    _W = chart_symbols()["_W"]
     t = sp.Symbol("t")
     if sp.diff(expr.subs({w: t * w for w in _W}, simultaneous=True), t, 3) != 0:
         return None
@@ -299,15 +365,18 @@ class QuadraticCondition(CompiledCondition):
         azimuth), the condition over the six evaluation coordinates), see :func:`quadratic_programs`."""
         self.conditions, self.name, self.expression, self.chart = conditions, name, expression, chart
         self.coordinates = chart.coordinates
-        self.variables = (_T, _P, _A)
         self.coefficient_program, self.point_program = programs
+
+    @property
+    def variables(self) -> tuple[sp.Symbol, ...]:
+        return _box_symbols()
 
     @classmethod
     def try_compile(cls, conditions: Conditions, name: str, chart: Chart = PAPER_CHART) -> "QuadraticCondition | None":
         """The quadratic form in Omega, or None when the condition is not quadratic in Omega."""
-        W = sp.Matrix(_W)
-        expr = chart.symbolic(conditions, W, sum(w**2 for w in _W))[name]
-        programs = cache.cached(cache.key("quadratic", sp.srepr(expr)), lambda: quadratic_programs(expr))
+        _W = chart_symbols()["_W"]
+        expr = chart.symbolic(conditions, sp.Matrix(_W), sum(w**2 for w in _W))[name]
+        programs = quadratic_programs(expr)
         return None if programs is None else cls(conditions, name, expr, programs, chart)
 
     def state(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -495,6 +564,7 @@ def compile_condition(conditions: Conditions, name: str = "y2", chart: Chart | N
 
     ``chart``: the attitude chart of the boxes; default the paper's for its barrier, and the
     barrier's own (:func:`gebc.levels.chart_for`) for the families of :mod:`gebc.barriers`.
+    Cached on disk (:mod:`gebc.cache`) under an exact fingerprint of (conditions, chart, name).
     """
     if name not in CONDITION_NAMES:
         raise InputError("condition", f"unknown condition {name!r}", f"choose one of {CONDITION_NAMES}")
@@ -507,8 +577,18 @@ def compile_condition(conditions: Conditions, name: str = "y2", chart: Chart | N
             from .levels import chart_for
 
             chart = chart_for(conditions.barrier)
+    try:
+        key = cache.key("compiled", name, cache.fingerprint((conditions, chart)))
+    except cache.Unfingerprintable:  # e.g. a control law written outside gebc: compiled every time
+        key = None
+    stored = cache.load(key) if key else None
+    if stored is not None:
+        return CompiledCondition.restored(stored, conditions, chart)
     quadratic = QuadraticCondition.try_compile(conditions, name, chart)
-    return quadratic if quadratic is not None else GenericCondition(conditions, name, chart=chart)
+    compiled = quadratic if quadratic is not None else GenericCondition(conditions, name, chart=chart)
+    if key:
+        cache.store(key, compiled.stored())
+    return compiled
 
 
 @dataclass

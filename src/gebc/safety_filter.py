@@ -34,10 +34,10 @@ from dataclasses import dataclass, field
 from typing import Any, Sequence
 
 import numpy as np
-import sympy as sp
+from .lazy import sympy as sp
 
 from . import so3
-from .conditions import Conditions, STATE_SYMBOLS
+from .conditions import Conditions, symbol_table
 from .errors import InputError
 from .model import finite_vector
 
@@ -50,7 +50,7 @@ DEFAULT_SOLVER = "daqp"
 
 def compile_state_function(expressions: Sequence[sp.Expr]):
     """Float evaluator of expressions over (theta, xi1..3, w1..3), vectorized (numpy, CSE'd)."""
-    return sp.lambdify(list(STATE_SYMBOLS), list(expressions), modules="numpy", cse=True)
+    return sp.lambdify(list(symbol_table()["STATE_SYMBOLS"]), list(expressions), modules="numpy", cse=True)
 
 
 def state_arguments(R: np.ndarray, W: np.ndarray) -> list[np.ndarray]:
