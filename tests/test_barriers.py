@@ -28,7 +28,7 @@ from gebc.dynamics import RigidBody, integrate, sample_uncertainty, worst_distur
 from gebc.envelope import EnvelopeSettings, bracket_slice, cap_bounds, compute_envelope, decide_slice
 from gebc.errors import InputError
 from gebc.evaluators import FLOATS, Program
-from gebc.levels import LevelFilter, filtered, level_slices, slice_setup
+from gebc.levels import LevelFilter, angle_gradient_bound, chart_for, filtered, level_slices, slice_setup
 from gebc.model import AttitudeSystem, Uncertainty, exact
 from gebc.prover import Region, compile_condition, prove
 from helpers import NONDIAGONAL_J, random_unit
@@ -296,9 +296,24 @@ def test_cap_below_mu1_B_over_gradient(family, cone_slices):
     ratio = barrier.mu1 * B / np.linalg.norm(gradient_function(cond)(R), axis=1)
     assert 0 < result.cap <= ratio.min()
     # not vacuous: B and |g| = sin(cone angle) depend on the angle alone, so mu1 b_n / max |g| is
-    # the sampled minimum; max |g| is enclosed by a budgeted branch and bound (maximum_bound,
-    # 20,000 boxes: within ~10% here, documented as stopping when the budget is spent)
-    assert result.cap >= 0.85 * ratio.min()
+    # the sampled minimum (at the outer edge), and the closed form max |g| = sin(angle_hi) gives it
+    # to rounding (the budgeted branch and bound it replaced was 7-30 % low near angle 0)
+    assert result.cap >= ratio.min() * (1 - 1e-9)
+
+
+@pytest.mark.parametrize("family", [*CONE_FAMILIES, "pointing-oblique"])
+def test_cone_gradient_is_the_sine_of_the_chart_angle(family):
+    """The closed form behind the cone families' cap: |g(R)| = sin(c0) on their charts, from the
+    one symbolic definition (barrier_calculus), at random chart points over the whole angle range."""
+    cond = Conditions(SYSTEM, GEO, FAMILIES[family])
+    chart = chart_for(cond.barrier)
+    rng = np.random.default_rng(11)
+    pts = np.column_stack([rng.uniform(0, math.pi, 20_000), rng.uniform(-math.pi, math.pi, (20_000, 2))])
+    g = np.linalg.norm(gradient_function(cond)(chart_rotations(chart, pts)), axis=1)
+    np.testing.assert_allclose(g, np.sin(pts[:, 0]), atol=1e-12)
+    bound = angle_gradient_bound(cond.barrier, chart, (np.array([[0.2, 0, 0], [0.1, 1, 1]]), np.array([[0.3, 1, 1], [0.25, 2, 2]])))
+    assert math.sin(0.3) <= bound <= math.sin(0.3) * (1 + 1e-15)
+    assert angle_gradient_bound(FAMILIES["custom"], chart, (pts[:1], pts[:1])) is None  # no closed form: branch and bound
 
 
 # ---- 4. prover soundness per family -------------------------------------------------------------

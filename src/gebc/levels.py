@@ -434,9 +434,28 @@ def _skip_outside(compiled: CompiledCondition):
     return None
 
 
+def angle_gradient_bound(barrier: GeometricBarrier, chart: Chart, boxes: tuple[np.ndarray, np.ndarray]) -> float | None:
+    """``max |g(R)|`` in closed form for the cone families, whose chart's first coordinate is
+    their angle: ``B = c . (R b) + const`` (unit c, b: tilt, pointing, keep-out) has
+    ``B' = c . R hat(Omega) b = (b x R^T c) . Omega``, so ``|g| = sin(angle between R b and c)``;
+    the cone about ``R_d`` (``D - 1 + cos theta``) has ``|g| = sin theta``. The rigorous upper
+    end of sin over the boxes' angle range; None for other barriers or charts."""
+    if not ((cone_of(barrier) is not None and isinstance(chart, ConeChart)) or (isinstance(barrier, AttitudeCone) and isinstance(chart, ReferenceChart))):
+        return None
+    lo, hi = boxes
+    if not len(lo):
+        return 0.0
+    return float(intervals.sin(Interval(float(np.min(lo[:, 0])), float(np.max(hi[:, 0])))).hi)
+
+
 def gradient_norm_bound(conditions: Conditions, compiled: CompiledCondition, boxes: tuple[np.ndarray, np.ndarray], **kw) -> float:
     """A rigorous upper bound of ``max |g(R)|`` (``B' = g . Omega``) over the chart boxes (those
-    outside a :class:`LevelFilter`'s set skipped): the cap's denominator."""
+    outside a :class:`LevelFilter`'s set skipped): the cap's denominator. Closed form for the
+    cone families (:func:`angle_gradient_bound`, exact over a slice); branch and bound otherwise,
+    and where a level filter (other barriers) leaves part of the slice, which can only lower it."""
+    closed = angle_gradient_bound(conditions.barrier, compiled.chart, boxes)
+    if closed is not None and not isinstance(compiled, LevelFilter):
+        return closed
     _, g_R, _ = conditions.barrier_calculus
     R = sp.Matrix(compiled.chart.rotation(_T, _P, _A, sp.sin, sp.cos))
     g = g_R.subs({R_SYMBOLS[i, j]: R[i, j] for i in range(3) for j in range(3)}, simultaneous=True)
@@ -449,7 +468,11 @@ def gradient_norm_bound(conditions: Conditions, compiled: CompiledCondition, box
             _, straddle, smear = compiled._classify(lo, hi)
             return np.where(straddle, np.argmax(smear[:, :3], axis=1), np.argmax(hi - lo, axis=1))
     top = maximum_bound(sum((gi**2 for gi in g), sp.Integer(0)), boxes[0], boxes[1], skip=_skip_outside(compiled), inside=inside, axis=axis, **kw)
-    return float((intervals.sqrt(Interval(max(top, 0.0)))).hi) if math.isfinite(top) else 0.0
+    if math.isfinite(top):
+        searched = float((intervals.sqrt(Interval(max(top, 0.0)))).hi)
+    else:  # -inf: no box in the set (nothing to cap); +inf or NaN: no finite bound (cap 0)
+        searched = 0.0 if top == -math.inf else math.inf
+    return searched if closed is None else min(closed, searched)
 
 
 def level_upper_bound(barrier: GeometricBarrier, *, budget: int = 40_000, tolerance: float = 1e-4) -> float:
