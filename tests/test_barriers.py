@@ -591,3 +591,17 @@ def test_an_empty_intersection_is_refused_before_any_work():
                          progress=False, others=[keep_out])
     assert err.value.field == "barriers" and "do not intersect" in str(err.value)
     check_intersection([keep_in, KeepOut([0, 0, 1], [0, 1, 0], 0.5, 20.0, 12.0)])  # overlapping: no error
+
+
+def test_an_unbounded_gradient_search_gives_no_finite_bound(monkeypatch):
+    """A branch and bound that ends with an infinite enclosure of |g|^2 must not read as |g| = 0
+    (that would make the cap mu1 b / max|g| infinite, i.e. no cap)."""
+    import gebc.levels as levels
+
+    cond = Conditions(SYSTEM, GEO, FAMILIES["custom"])
+    compiled = filtered(cond, compile_condition(cond, "y2"), [])
+    lo, hi = compiled.initial_boxes(Region(0.0, 1.0, 0.0, 1.0))
+    monkeypatch.setattr(levels, "maximum_bound", lambda *a, **k: math.inf)
+    assert levels.gradient_norm_bound(cond, compiled, (lo, hi)) == math.inf
+    monkeypatch.setattr(levels, "maximum_bound", lambda *a, **k: -math.inf)  # no box in the set
+    assert levels.gradient_norm_bound(cond, compiled, (lo, hi)) == 0.0
