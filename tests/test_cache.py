@@ -155,3 +155,14 @@ def test_gebc_verify_on_a_cached_scenario_never_imports_sympy(tmp_path):
     assert "Verified" in first and "sympy loaded: True exit 0" in first  # compiled: SymPy was needed
     assert "Verified" in second and "sympy loaded: False exit 0" in second
     assert first.split("(")[0] == second.split("(")[0]
+
+
+def test_the_cache_keeps_the_most_recently_used_entries(cache_dir, monkeypatch):
+    monkeypatch.setattr(cache, "MAX_ENTRIES", 8)
+    for i in range(8):
+        cache.store(f"k{i}", i)
+        os.utime(cache_dir / f"k{i}.pickle", (1000 + i, 1000 + i))
+    assert cache.load("k0") == 0  # used: now the most recent
+    cache.store("k8", 8)  # the ninth: prune to 6, oldest first
+    kept = sorted(p.stem for p in cache_dir.glob("*.pickle"))
+    assert kept == ["k0", "k4", "k5", "k6", "k7", "k8"]

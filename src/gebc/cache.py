@@ -9,8 +9,8 @@ the one symbolic definition or to the compiler gives a new key, so a stale entry
 (safe invalidation by construction). The key needs no SymPy, and an entry unpickles without it
 (:class:`gebc.evaluators.Program` stores exact constants and ``srepr`` text), so a quick query
 on a scenario seen before never imports SymPy. An unreadable entry is recompiled. Location:
-``$GEBC_CACHE_DIR``, else ``$XDG_CACHE_HOME/gebc`` or ``~/.cache/gebc``; ``GEBC_CACHE=0`` turns
-it off. Entries are pickles written by this user's own gebc (load only caches you trust, as with
+``$GEBC_CACHE_DIR``, else ``$XDG_CACHE_HOME/gebc`` or ``~/.cache/gebc``, at most
+:data:`MAX_ENTRIES` entries (least recently used go first); ``GEBC_CACHE=0`` turns it off. Entries are pickles written by this user's own gebc (load only caches you trust, as with
 any pickle).
 """
 
@@ -31,6 +31,8 @@ from typing import Any
 import numpy as np
 
 _source_digest: str | None = None
+#: entries kept (~15-150 kB each): storing beyond it removes the least recently used quarter
+MAX_ENTRIES = 4096
 
 
 class Unfingerprintable(TypeError):
@@ -143,11 +145,17 @@ def load(key_: str) -> Any | None:
     folder = directory()
     if folder is None:
         return None
+    path = folder / f"{key_}.pickle"
     try:
-        with open(folder / f"{key_}.pickle", "rb") as f:
-            return pickle.load(f)
+        with open(path, "rb") as f:
+            value = pickle.load(f)
     except Exception:  # missing, truncated or unreadable: the caller rebuilds
         return None
+    try:
+        os.utime(path)  # recently used: kept by _prune
+    except OSError:
+        pass
+    return value
 
 
 def store(key_: str, value: Any) -> None:
@@ -163,5 +171,16 @@ def store(key_: str, value: Any) -> None:
         with open(tmp, "wb") as f:
             pickle.dump(value, f, protocol=pickle.HIGHEST_PROTOCOL)
         os.replace(tmp, path)
+        _prune(folder)
     except (OSError, pickle.PicklingError, TypeError, AttributeError):
         pass
+
+
+def _prune(folder: Path) -> None:
+    """Keep the cache within :data:`MAX_ENTRIES`: drop the least recently used quarter beyond it."""
+    entries = list(folder.glob("*.pickle"))
+    if len(entries) <= MAX_ENTRIES:
+        return
+    by_age = sorted(entries, key=lambda p: p.stat().st_mtime)
+    for old in by_age[: len(entries) - MAX_ENTRIES * 3 // 4]:
+        old.unlink(missing_ok=True)
