@@ -342,12 +342,12 @@ def quadratic_programs(expr: sp.Expr) -> tuple[Program, Program] | None:
     when ``expr`` is not quadratic in Omega."""
     _T, _P, _A = _box_symbols()
     _W = chart_symbols()["_W"]
-    t = sp.Symbol("t")
-    if sp.diff(expr.subs({w: t * w for w in _W}, simultaneous=True), t, 3) != 0:
+    grad = [sp.diff(expr, w) for w in _W]
+    hessian = [sp.diff(grad[i], _W[j]) for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))]
+    if any(h.free_symbols & set(_W) for h in hessian):  # second derivatives free of Omega <=> quadratic
         return None
     zero = {w: 0 for w in _W}
-    grad = [sp.diff(expr, w) for w in _W]
-    M = [sp.diff(grad[i], _W[j]).subs(zero) / 2 for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))]
+    M = [h / 2 for h in hessian]
     g = [gi.subs(zero) for gi in grad]
     return Program([*M, *g, expr.subs(zero)], (_T, _P, _A)), Program([expr], (_T, _P, _A, *_W))
 
