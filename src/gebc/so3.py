@@ -16,11 +16,11 @@ Array = NDArray[np.float64]
 def hat(v: ArrayLike) -> Array:
     """Skew-symmetric matrix of ``v`` (shape (..., 3) -> (..., 3, 3)): ``hat(v) @ x == v x x``."""
     v = np.asarray(v, dtype=float)
-    z = np.zeros(v.shape[:-1])
+    out = np.zeros(v.shape[:-1] + (3, 3))  # filled in place: the integrator calls this on small batches
     x, y, w = v[..., 0], v[..., 1], v[..., 2]
-    return np.stack(
-        [np.stack([z, -w, y], -1), np.stack([w, z, -x], -1), np.stack([-y, x, z], -1)], -2
-    )
+    out[..., 0, 1], out[..., 0, 2], out[..., 1, 2] = -w, y, -x
+    out[..., 1, 0], out[..., 2, 0], out[..., 2, 1] = w, -y, x
+    return out
 
 
 def cross(a: Array, b: Array) -> Array:
@@ -28,7 +28,9 @@ def cross(a: Array, b: Array) -> Array:
     small batches, which is what the integrator's inner loop evaluates)."""
     a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
     b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0], out[..., 1], out[..., 2] = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+    return out
 
 
 def vee(m: ArrayLike) -> Array:
