@@ -87,6 +87,10 @@ def test_fingerprints_are_exact_and_refuse_what_they_cannot_name():
     assert cache.fingerprint([1, 2]) != cache.fingerprint((1, 2)) != cache.fingerprint([1.0, 2.0])
     with pytest.raises(cache.Unfingerprintable):
         cache.fingerprint(lambda R, W: W)  # a law written here: its source is not in the key
+    import json
+
+    with pytest.raises(cache.Unfingerprintable):
+        cache.fingerprint([json])  # a module whose code the key does not cover
     loop: list = []
     loop.append(loop)
     with pytest.raises(cache.Unfingerprintable):

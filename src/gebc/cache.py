@@ -85,7 +85,7 @@ def fingerprint(value: Any) -> str:
 def _write(v: Any, out: list[str], path: set[int]) -> None:  # noqa: C901 - one case per kind of value
     if id(v) in path:
         raise Unfingerprintable("a value that contains itself")
-    if isinstance(v, (tuple, list, dict, types.FunctionType)) or hasattr(v, "__dict__"):
+    if isinstance(v, (tuple, list, dict, types.FunctionType)) or (hasattr(v, "__dict__") and not isinstance(v, types.ModuleType)):
         path = path | {id(v)}
     if v is None or isinstance(v, (bool, str, int, Fraction)):
         out.append(f"{type(v).__name__}:{v!r};")
@@ -110,6 +110,10 @@ def _write(v: Any, out: list[str], path: set[int]) -> None:  # noqa: C901 - one 
             _write(k, out, path)
             _write(v[k], out, path)
         out.append("}")
+    elif isinstance(v, types.ModuleType):  # gebc's modules and SymPy are in the key (source, version)
+        if v.__name__.split(".")[0] not in ("gebc", "sympy", "numpy", "math"):
+            raise Unfingerprintable(f"module {v.__name__}")
+        out.append(f"module:{v.__name__};")
     elif type(v).__module__.startswith("sympy"):
         out.append(f"sympy:{sys.modules['sympy'].srepr(v)};")
     elif isinstance(v, types.FunctionType):
