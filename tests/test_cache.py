@@ -56,7 +56,15 @@ def test_any_change_misses(scenario, cache_dir, monkeypatch):
     kp, kd = [1.0, 2.0, 3.0], [0.5, 0.5, 0.5]
     prover.compile_condition(Conditions(scenario.system, EulerPD(kp, kd), scenario.barrier))
     prover.compile_condition(Conditions(scenario.system, EulerPD([1.0, 2.0, 3.0000001], kd), scenario.barrier))
-    assert len(list(cache_dir.glob("*.pickle"))) == 5
+    from dataclasses import replace
+
+    from gebc.model import Uncertainty
+
+    b = scenario.barrier
+    prover.compile_condition(Conditions(scenario.system, scenario.controllers[0], replace(b, D=np.nextafter(b.D, 1.0))))
+    system = replace(scenario.system, uncertainty=Uncertainty.box([0.3, 0.3, 0.30000000000000004]))
+    prover.compile_condition(Conditions(system, scenario.controllers[0], b))
+    assert len(list(cache_dir.glob("*.pickle"))) == 7
     # a changed compiler (its source hash): every key changes
     old = cache.key("quadratic", "x")
     monkeypatch.setattr(cache, "_source_digest", "another compiler")
