@@ -91,6 +91,11 @@ def test_fingerprints_are_exact_and_refuse_what_they_cannot_name():
     assert one == cache.fingerprint(EulerPD([1.0, 2.0, 3.0], [0.5, 0.5, 0.5]))
     assert one != cache.fingerprint(EulerPD([1.0, 2.0, np.nextafter(3.0, 4.0)], [0.5, 0.5, 0.5]))  # one ulp
     assert one != cache.fingerprint(EulerPD([1.0, 2.0, 3.0], [0.5, 0.5, 0.5], output="acceleration"))
+    from dataclasses import replace
+
+    # the law's captured values count, not only the parameters recorded next to it
+    same_record = [replace(EulerPD([1.0, 2.0, k], [0.5, 0.5, 0.5]), parameters={}) for k in (3.0, 4.0)]
+    assert cache.fingerprint(same_record[0]) != cache.fingerprint(same_record[1])
     assert cache.fingerprint(np.array([1.0, 2.0])) != cache.fingerprint(np.array([[1.0, 2.0]]))
     assert cache.fingerprint([1, 2]) != cache.fingerprint((1, 2)) != cache.fingerprint([1.0, 2.0])
     with pytest.raises(cache.Unfingerprintable):
