@@ -1,6 +1,9 @@
-"""Shared test fixtures: random states, the paper's model, a closed-loop simulator."""
+"""Shared test fixtures: random states, the paper's model, a closed-loop simulator, process checks."""
 
 from __future__ import annotations
+
+import glob
+import time
 
 import numpy as np
 from scipy.integrate import solve_ivp
@@ -57,3 +60,21 @@ def standard_cases() -> dict:
             lambda R, W: sp.Matrix([-2 * sp.atan2(R[2, 1], R[2, 2]) - 3 * sp.sin(W[0]), -2 * sp.asin(-R[2, 0]) - 3 * W[1], -R[1, 0] - 3 * W[2]]),
             output="acceleration", name="custom"), paper_barrier()),
     }
+
+
+def workers_exit(marker: str, timeout: float = 5.0) -> bool:
+    """True once no process whose command line contains ``marker`` is left (Linux /proc)."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        alive = []
+        for cmdline in glob.glob("/proc/[0-9]*/cmdline"):
+            try:
+                with open(cmdline, "rb") as f:
+                    if marker.encode() in f.read():
+                        alive.append(cmdline)
+            except OSError:
+                continue
+        if not alive:
+            return True
+        time.sleep(0.1)
+    return False

@@ -2,7 +2,6 @@
 falsifier, the theta -> 0 limit, resume after a kill, results on disk and plots; early clip gives
 the full brackets' clipped values within delta and every slice it decides by the clip is proven."""
 
-import glob
 import json
 import math
 import os
@@ -24,7 +23,7 @@ from gebc.prover import Region, Status, prove
 from gebc.evaluators import FLOATS, Program
 from gebc.model import AttitudeSystem, Uncertainty
 from gebc.results import EnvelopeResult
-from helpers import PAPER_J, paper_barrier, random_unit
+from helpers import PAPER_J, paper_barrier, random_unit, workers_exit
 
 SYSTEM = AttitudeSystem(PAPER_J, Uncertainty.box(0.3))
 BARRIER = paper_barrier()
@@ -216,24 +215,6 @@ def test_results_round_trip_and_plot(tmp_path, small_runs):
     assert "K1" in summary and "K2acc" in summary
 
 
-def _workers_exit(marker: str, timeout: float = 5.0) -> bool:
-    """True once no process whose command line contains ``marker`` is left (Linux /proc)."""
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        alive = []
-        for cmdline in glob.glob("/proc/[0-9]*/cmdline"):
-            try:
-                with open(cmdline, "rb") as f:
-                    if marker.encode() in f.read():
-                        alive.append(cmdline)
-            except OSError:
-                continue
-        if not alive:
-            return True
-        time.sleep(0.1)
-    return False
-
-
 def test_resume_after_kill_gives_identical_result(tmp_path):
     scenario = tmp_path / "s.toml"
     text = open(os.path.join(EXAMPLES, "paper-gains-reordered.toml")).read()
@@ -249,7 +230,7 @@ def test_resume_after_kill_gives_identical_result(tmp_path):
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    assert _workers_exit(str(out)), "worker processes outlived the killed run"
+    assert workers_exit(str(out)), "worker processes outlived the killed run"
     finished = sorted(p.name for p in (out / "slices").glob("*.json"))
     assert 0 < len(finished) < 16 and not (out / "envelope.json").exists()
     stamps = {p: (out / "slices" / p).stat().st_mtime_ns for p in finished}

@@ -1,7 +1,6 @@
 """Ctrl-C of gebc envelope: everything stops promptly, finished slices are kept, no worker
 process is left behind, and a rerun resumes from the kept slices."""
 
-import glob
 import os
 import re
 import signal
@@ -11,27 +10,11 @@ import time
 
 import pytest
 
+from helpers import workers_exit
+
 EXAMPLES = os.path.join(os.path.dirname(__file__), "..", "examples")
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc and forks workers")
-
-
-def _workers_exit(marker: str, timeout: float = 5.0) -> bool:
-    """True once no process whose command line contains ``marker`` is left (Linux /proc)."""
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        alive = []
-        for cmdline in glob.glob("/proc/[0-9]*/cmdline"):
-            try:
-                with open(cmdline, "rb") as f:
-                    if marker.encode() in f.read():
-                        alive.append(cmdline)
-            except OSError:
-                continue
-        if not alive:
-            return True
-        time.sleep(0.1)
-    return False
 
 
 def _wait_for_slices(out, count: int, proc, timeout: float = 180.0) -> list[str]:
@@ -73,7 +56,7 @@ def test_ctrl_c_stops_promptly_keeps_slices_and_resumes(tmp_path):
     assert wall < 5.0, f"took {wall:.1f} s to stop after SIGINT"
     assert proc.returncode == 130, (proc.returncode, stderr)
     assert "interrupted" in stderr and "resume" in stderr and "Traceback" not in stderr, stderr
-    assert _workers_exit(str(out)), "worker processes outlived the interrupted run"
+    assert workers_exit(str(out)), "worker processes outlived the interrupted run"
     kept = sorted(p.name for p in (out / "slices").glob("*.json"))
     assert set(finished) <= set(kept) and 0 < len(kept) < 6 and not (out / "envelope.json").exists()
     stamps = {p: (out / "slices" / p).stat().st_mtime_ns for p in kept}
@@ -88,4 +71,4 @@ def test_ctrl_c_stops_promptly_keeps_slices_and_resumes(tmp_path):
     assert new and all((out / "slices" / p).stat().st_mtime_ns == t for p, t in stamps.items()), "finished slices were recomputed"
     counts = [int(m) for m in re.findall(r"slices:.*?\| *(\d+)/6", stderr)]
     assert counts and counts[0] == len(kept), stderr
-    assert _workers_exit(str(out))
+    assert workers_exit(str(out))
