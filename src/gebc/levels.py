@@ -292,6 +292,10 @@ class LevelFilter(CompiledCondition):
         self.name, self.dim, self.coordinates = inner.name, inner.dim, inner.coordinates
         self.point_program, self.conditions, self.chart = inner.point_program, inner.conditions, inner.chart
 
+    @property
+    def expression(self) -> sp.Expr:
+        return self.inner.expression
+
     def with_window(self, window: tuple[float, float] | None, theta_range: tuple[float, float] | None = None) -> "LevelFilter":
         return LevelFilter(self.inner, self.constraints, window, theta_range or self.theta_range)
 

@@ -237,15 +237,18 @@ class CompiledCondition:
     def expression(self) -> sp.Expr:
         """The condition over the chart's variables (:attr:`variables`)."""
         if self._expression is None:
+            if "_expression_text" not in self.__dict__:
+                raise AttributeError(f"this {type(self).__name__} has no expression")
             self._expression = sp.sympify(self._expression_text)
         return self._expression
 
     @expression.setter
     def expression(self, value: sp.Expr) -> None:
         self._expression = value
+        self.__dict__.pop("_expression_text", None)  # written again at the next pickle
 
     def __getstate__(self) -> dict:
-        if "_expression_text" not in self.__dict__:
+        if self._expression is not None and "_expression_text" not in self.__dict__:
             self._expression_text = sp.srepr(self._expression)
         return {k: v for k, v in self.__dict__.items() if k != "_expression"}
 
