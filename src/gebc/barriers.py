@@ -29,9 +29,9 @@ from dataclasses import dataclass, field
 from typing import Callable, ClassVar, Sequence
 
 import numpy as np
-from .lazy import sympy as sp
 
 from .errors import InputError
+from .lazy import sympy as sp
 from .model import GebcGains, RootChoice, check_gains, exact, finite_number, finite_vector
 
 #: The rotation matrix as symbols ``R11 .. R33`` (row, column; 1-based as in the TOML strings).

@@ -11,9 +11,8 @@ from dataclasses import dataclass
 from functools import cache, cached_property
 from typing import TYPE_CHECKING, Any, Literal
 
-from .lazy import sympy as sp
-
 from .controllers import Controller
+from .lazy import sympy as sp
 from .model import AttitudeSystem, Barrier
 
 if TYPE_CHECKING:

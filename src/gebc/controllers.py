@@ -12,9 +12,9 @@ from functools import cached_property
 from typing import TYPE_CHECKING, Callable, Literal, Sequence
 
 import numpy as np
-from .lazy import sympy as sp
 
 from .errors import InputError
+from .lazy import sympy as sp
 from .model import exact, finite_number, finite_vector
 
 Output = Literal["torque", "acceleration"]

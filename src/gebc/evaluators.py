@@ -18,7 +18,9 @@ from fractions import Fraction
 from typing import Any, Callable, Sequence
 
 import numpy as np
+
 from .lazy import sympy as sp
+
 
 def _float(value: Any) -> float:
     """A constant as a float; beyond the float range, +-inf (as numpy's arithmetic would give)."""

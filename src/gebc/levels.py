@@ -29,7 +29,6 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
-from .lazy import sympy as sp
 
 from . import gradients, intervals
 from .barriers import AttitudeCone, CustomBarrier, GeometricBarrier, KeepOut, Pointing, R_SYMBOLS, Tilt
@@ -37,6 +36,7 @@ from .conditions import Conditions, OMEGA, hat
 from .errors import InputError
 from .evaluators import Program
 from .intervals import Interval
+from .lazy import sympy as sp
 from .prover import PAPER_CHART, BoxBounds, Chart, CompiledCondition, Region, RotationChart, _A, _P, _T, _centres, _direction_pieces, _magnitude, unit_vector
 
 PI_UP = float(np.nextafter(math.pi, np.inf))

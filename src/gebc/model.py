@@ -11,9 +11,9 @@ from dataclasses import dataclass, field
 from typing import Literal, Sequence
 
 import numpy as np
-from .lazy import sympy as sp
 
 from .errors import InputError
+from .lazy import sympy as sp
 
 UncertaintyKind = Literal["none", "box", "ball", "vector"]
 

@@ -34,11 +34,11 @@ from dataclasses import dataclass, field
 from typing import Any, Sequence
 
 import numpy as np
-from .lazy import sympy as sp
 
 from . import so3
 from .conditions import Conditions, symbol_table
 from .errors import InputError
+from .lazy import sympy as sp
 from .model import finite_vector
 
 #: What an infeasible step applies: the nominal torque clipped to the bounds, or the bounded
