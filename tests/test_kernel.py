@@ -340,3 +340,17 @@ def test_an_unknown_evaluator_is_refused_by_name(monkeypatch):
     with pytest.raises(InputError) as err:
         kernel_module()
     assert err.value.field == "GEBC_KERNEL" and "numba" in err.value.fix
+
+
+def test_a_first_compilation_is_announced_before_it_starts(tmp_path, monkeypatch):
+    """The first warm-up on a machine says so before the ~20 s compilation (no silent wait), once."""
+    from gebc.evaluators import warm_kernel
+
+    monkeypatch.setenv("GEBC_CACHE_DIR", str(tmp_path))
+    monkeypatch.delenv("GEBC_CACHE", raising=False)
+    heard: list[str] = []
+    warm_kernel(heard.append)
+    assert len(heard) == 1 and heard[0].startswith("compiling gebc's interval kernel")
+    assert list(tmp_path.glob("kernel-*.compiled"))
+    warm_kernel(heard.append)  # compiled here before: loaded from numba's cache, nothing to say
+    assert len(heard) == 1

@@ -210,13 +210,42 @@ def kernel_module(load: bool = False) -> Any:
 
 
 def warm_kernel(note: Callable[[str], None] | None = None) -> None:
-    """Load the kernel now (before forking workers, so that they share it); ``note`` hears of a
-    first compilation on this machine (it takes seconds, then stays cached)."""
+    """Load the kernel now (before forking workers, so that they share it). ``note`` hears, before
+    it starts, that this machine compiles it for the first time (~15-20 s, then cached), and
+    after it, of any compilation that took seconds (e.g. numba's cache was cleared)."""
     kernel = kernel_module(load=True)
-    if kernel is not None:
-        seconds = kernel.warm()
-        if seconds > 3 and note is not None:
-            note(f"compiled gebc's interval kernel in {seconds:.0f} s (once per machine: cached for later runs)")
+    if kernel is None:
+        return
+    marker = _kernel_marker(kernel)
+    first = marker is not None and not marker.exists()
+    if first and note is not None:
+        note("compiling gebc's interval kernel: once per machine, ~20 s (numba caches it for later runs)")
+    seconds = kernel.warm()
+    if seconds > 3 and note is not None and not first:
+        note(f"compiled gebc's interval kernel in {seconds:.0f} s (once per machine: cached for later runs)")
+    if marker is not None:
+        try:
+            marker.parent.mkdir(parents=True, exist_ok=True)
+            marker.touch()
+        except OSError:
+            pass
+
+
+def _kernel_marker(kernel: Any) -> Any:
+    """A file that says this kernel (its source, numba, Python, machine) has been compiled here;
+    None when the disk cache is off."""
+    import hashlib
+    import platform
+
+    from . import cache
+
+    folder = cache.directory()
+    if folder is None:
+        return None
+    h = hashlib.sha256()
+    for part in (open(kernel.__file__, "rb").read(), kernel.numba.__version__.encode(), sys.version.encode(), platform.machine().encode()):
+        h.update(part + b"\0")
+    return folder.parent / f"kernel-{h.hexdigest()[:16]}.compiled"
 
 
 def kernel_run(owner: Any, function: Any, n_inputs: int, ns: Any, inputs: Sequence[Any]) -> list[Any] | None:
