@@ -166,12 +166,15 @@ def test_gebc_verify_on_a_cached_scenario_never_imports_sympy(tmp_path):
               "sys.argv = ['gebc', 'verify', sys.argv[1], '--controller', 'K1', '--theta', '0.30', '0.37', '--omega', '0', '0.5']\n"
               "try:\n    app()\nexcept SystemExit as e:\n    code = e.code\n"
               "print('sympy loaded:', 'sympy.core' in sys.modules, 'exit', code)\n")
-    toml = os.path.join(EXAMPLES, "paper-gains-reordered.toml")
-    first = subprocess.run([sys.executable, "-c", script, toml], env=env, capture_output=True, text=True, check=True).stdout
-    second = subprocess.run([sys.executable, "-c", script, toml], env=env, capture_output=True, text=True, check=True).stdout
-    assert "Verified" in first and "sympy loaded: True exit 0" in first  # compiled: SymPy was needed
-    assert "Verified" in second and "sympy loaded: False exit 0" in second
-    assert first.split("(")[0] == second.split("(")[0]
+    for name, controller, region in (("paper-gains-reordered.toml", "K1", "'0.30', '0.37', '--omega', '0', '0.5'"),  # [barrier]
+                                     ("quadrotor-tilt.toml", "geometric", "'0.1', '0.2', '--omega', '0', '0.3'")):  # [[barriers]]
+        code = script.replace("'K1'", repr(controller)).replace("'0.30', '0.37', '--omega', '0', '0.5'", region)
+        args = [sys.executable, "-c", code, os.path.join(EXAMPLES, name)]
+        first = subprocess.run(args, env=env, capture_output=True, text=True, check=True).stdout
+        second = subprocess.run(args, env=env, capture_output=True, text=True, check=True).stdout
+        assert "Verified" in first and "sympy loaded: True exit 0" in first, (name, first)  # compiled: SymPy was needed
+        assert "Verified" in second and "sympy loaded: False exit 0" in second, (name, second)
+        assert first.split("(")[0] == second.split("(")[0]
 
 
 def test_the_cache_keeps_the_most_recently_used_entries(cache_dir, monkeypatch):

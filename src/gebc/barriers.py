@@ -26,7 +26,8 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass, field
-from typing import Callable, ClassVar, Sequence
+from functools import cache
+from typing import Any, Callable, ClassVar, Sequence
 
 import numpy as np
 
@@ -34,8 +35,19 @@ from .errors import InputError
 from .lazy import sympy as sp
 from .model import GebcGains, RootChoice, check_gains, exact, finite_number, finite_vector
 
-#: The rotation matrix as symbols ``R11 .. R33`` (row, column; 1-based as in the TOML strings).
-R_SYMBOLS = sp.Matrix(3, 3, lambda i, j: sp.Symbol(f"R{i + 1}{j + 1}", real=True))
+@cache
+def rotation_symbols() -> Any:
+    """``R_SYMBOLS``: the rotation matrix as symbols ``R11 .. R33`` (row, column; 1-based as in
+    the TOML strings), one matrix per process, built at first use (also as the module attribute,
+    PEP 562 ``__getattr__`` below: loading a scenario does not import SymPy)."""
+    return sp.Matrix(3, 3, lambda i, j: sp.Symbol(f"R{i + 1}{j + 1}", real=True))
+
+
+def __getattr__(name: str) -> Any:
+    if name == "R_SYMBOLS":
+        return rotation_symbols()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 BARRIER_KINDS = ("attitude_cone", "tilt", "pointing", "keep_out", "custom")
 
 
@@ -96,8 +108,8 @@ class GeometricBarrier(GebcGains):
 
     def as_dict(self) -> dict:
         d = {"kind": self.kind, "name": self.label, "lambda1": self.lambda1, "lambda2": self.lambda2, "cap_mu1": self.cap_mu1,
-             "mu1": self.mu1, "mu2": self.mu2, "level_max": self.level_max, "expression": str(self.expression(R_SYMBOLS)),
-             "expression_decimal": str(sp.N(self.expression(R_SYMBOLS), 8))}
+             "mu1": self.mu1, "mu2": self.mu2, "level_max": self.level_max, "expression": str(self.expression(rotation_symbols())),
+             "expression_decimal": str(sp.N(self.expression(rotation_symbols()), 8))}
         d.update(self.parameters())
         from .levels import coordinate_label
 
@@ -136,7 +148,7 @@ def _numeric(barrier: GeometricBarrier) -> Callable:
     key = id(barrier)
     f = _NUMERIC.get(key)
     if f is None:
-        f = _NUMERIC[key] = sp.lambdify(list(R_SYMBOLS), barrier.expression(R_SYMBOLS), modules="numpy")
+        f = _NUMERIC[key] = sp.lambdify(list(rotation_symbols()), barrier.expression(rotation_symbols()), modules="numpy")
     return f
 
 
@@ -290,7 +302,7 @@ class CustomBarrier(GeometricBarrier):
         if isinstance(expr, str):
             expr = parse_barrier(expr, f"{key}.expression")
         expr = sp.sympify(expr)
-        stray = sorted(map(str, expr.free_symbols - set(R_SYMBOLS)))
+        stray = sorted(map(str, expr.free_symbols - set(rotation_symbols())))
         if stray:
             raise InputError(f"{key}.expression", f"B must be a function of R alone; it uses {stray}", "write it over R11 .. R33 (the entries of R, body to world) and numbers")
         if not expr.free_symbols:
@@ -304,10 +316,10 @@ class CustomBarrier(GeometricBarrier):
     def from_function(cls, function: Callable[[sp.Matrix], sp.Expr], *, lambda1: float, lambda2: float, cap_mu1: RootChoice = "larger",
                       name: str = "custom", level_max: float | None = None) -> "CustomBarrier":
         """Wrap ``function(R) -> B`` written once with SymPy operations on a 3x3 matrix."""
-        return cls(sp.sympify(function(R_SYMBOLS)), lambda1, lambda2, cap_mu1, name, level_max)
+        return cls(sp.sympify(function(rotation_symbols())), lambda1, lambda2, cap_mu1, name, level_max)
 
     def expression(self, R: sp.Matrix) -> sp.Expr:
-        return self.formula.subs({R_SYMBOLS[i, j]: R[i, j] for i in range(3) for j in range(3)}, simultaneous=True)
+        return self.formula.subs({rotation_symbols()[i, j]: R[i, j] for i in range(3) for j in range(3)}, simultaneous=True)
 
     @property
     def level_max(self) -> float:
@@ -325,7 +337,7 @@ def parse_barrier(text: str, key: str) -> sp.Expr:
     """A barrier written as text over ``R11 .. R33`` (and pi, sqrt, sin, cos, ...)."""
     from sympy.parsing.sympy_parser import parse_expr, standard_transformations
 
-    allowed = {str(s): s for s in R_SYMBOLS}
+    allowed = {str(s): s for s in rotation_symbols()}
     allowed.update({"pi": sp.pi, "sqrt": sp.sqrt, "sin": sp.sin, "cos": sp.cos, "tan": sp.tan, "exp": sp.exp, "log": sp.log,
                     "acos": sp.acos, "asin": sp.asin, "atan": sp.atan, "atan2": sp.atan2, "Abs": sp.Abs, "abs": sp.Abs})
     try:
