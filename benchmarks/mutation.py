@@ -1,4 +1,4 @@
-"""Mutation testing of gebc's trusted core (intervals, prover, certificate, model) with mutmut.
+"""Mutation testing of gebc's trusted core (intervals, prover, certificate, model, cache) with mutmut.
 
 For each chosen module the script
 
@@ -88,6 +88,11 @@ MODULES: dict[str, dict[str, list[str]]] = {
     "model": {
         "tests": ["tests/test_model.py", "tests/test_config.py", "tests/test_mutants.py"],
         "deselect": [],
+    },
+    "cache": {  # the compiled-condition cache: a false hit would hand the prover another condition
+        "tests": ["tests/test_cache.py"],
+        # runs the installed gebc in subprocesses, not the mutated copy: it cannot see a mutant
+        "deselect": ["tests/test_cache.py::test_gebc_verify_on_a_cached_scenario_never_imports_sympy"],
     },
 }
 
