@@ -186,3 +186,25 @@ def test_the_cache_keeps_the_most_recently_used_entries(cache_dir, monkeypatch):
     cache.store("k8", 8)  # the ninth: prune to 6, oldest first
     kept = sorted(p.stem for p in cache_dir.glob("*.pickle"))
     assert kept == ["k0", "k4", "k5", "k6", "k7", "k8"]
+
+
+def test_fingerprint_details_that_mutation_testing_asked_for(monkeypatch):
+    """Each assertion failed on a mutant of gebc.cache that the other tests let through."""
+    import math
+
+    from gebc import lazy
+
+    # numpy scalars are their Python values; dicts with keys of mixed types are ordered by repr
+    assert cache.fingerprint(np.int64(3)) == cache.fingerprint(3) and cache.fingerprint(np.float32(0.5)) == cache.fingerprint(0.5)
+    assert cache.fingerprint({1: "a", "b": 2}) == cache.fingerprint({"b": 2, 1: "a"})
+    # the modules a law may refer to are named, not refused (SymPy, deferred or not)
+    assert cache.fingerprint([lazy.sympy, math]) == "list[module:sympy;module:math;]"
+    # a gebc object that contains itself is refused, not followed forever
+    chart = prover.Chart()
+    chart.again = chart
+    with pytest.raises(cache.Unfingerprintable):
+        cache.fingerprint(chart)
+    # the source digest is computed on first use, the same every time
+    first = cache.key("x")
+    monkeypatch.setattr(cache, "_source_digest", None)
+    assert cache.key("x") == first
