@@ -208,3 +208,47 @@ def test_fingerprint_details_that_mutation_testing_asked_for(monkeypatch):
     first = cache.key("x")
     monkeypatch.setattr(cache, "_source_digest", None)
     assert cache.key("x") == first
+
+
+def test_fingerprints_tell_apart_what_a_false_hit_would_confuse():
+    """Values that differ only in content the fingerprint might skip (run H of the mutation
+    report: each line failed on a surviving mutant of gebc.cache)."""
+    import enum
+    import types
+
+    import sympy as sp
+
+    import gebc.prover
+    from gebc.model import Barrier
+
+    fp = cache.fingerprint
+    assert fp(np.array([1.0, 2.0])) != fp(np.array([1.0, 3.0]))  # array contents, not only dtype and shape
+    assert fp({"a": 1.0}) != fp({"b": 1.0})  # dict keys
+    assert fp(sp.Rational(1, 3)) != fp(sp.Rational(1, 4)) and fp(sp.Rational(1, 3)).startswith("sympy:")  # SymPy by srepr
+    Kind = enum.Enum("Kind", "A B")
+    assert fp(Kind.A) != fp(Kind.B)
+    f = gebc.prover.prove
+
+    def variant(defaults: tuple, kwdefaults: dict):
+        g = types.FunctionType(f.__code__, f.__globals__, f.__name__, defaults, f.__closure__)
+        g.__kwdefaults__, g.__module__, g.__qualname__ = kwdefaults, f.__module__, f.__qualname__
+        return g
+
+    assert fp(variant(f.__defaults__, f.__kwdefaults__)) == fp(f)
+    assert fp(variant((2e-7, *f.__defaults__[1:]), f.__kwdefaults__)) != fp(f)  # defaults
+    assert fp(variant(f.__defaults__, dict(f.__kwdefaults__, max_boxes=7))) != fp(f)  # keyword defaults
+    assert fp(prover.Chart()).startswith("gebc.prover.Chart(")  # the class by module and name
+    assert fp(Barrier(0.234, 20.0, 12.0)).startswith("gebc.model.Barrier(")
+    assert fp([gebc.prover, np]) == "list[module:gebc.prover;module:numpy;]"
+
+
+def test_the_cache_folder_defaults_and_nests(tmp_path, monkeypatch):
+    monkeypatch.delenv("GEBC_CACHE_DIR", raising=False)
+    monkeypatch.delenv("GEBC_CACHE", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cache.directory() == tmp_path / "xdg" / "gebc" / "compiled"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert cache.directory() == tmp_path / "home" / ".cache" / "gebc" / "compiled"
+    cache.store("k", 1)  # creates the nested folders
+    assert cache.load("k") == 1
