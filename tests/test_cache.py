@@ -225,8 +225,8 @@ def test_fingerprints_tell_apart_what_a_false_hit_would_confuse():
     assert fp(np.array([1.0, 2.0])) != fp(np.array([1.0, 3.0]))  # array contents, not only dtype and shape
     assert fp({"a": 1.0}) != fp({"b": 1.0})  # dict keys
     assert fp(sp.Rational(1, 3)) != fp(sp.Rational(1, 4)) and fp(sp.Rational(1, 3)).startswith("sympy:")  # SymPy by srepr
-    Kind = enum.Enum("Kind", "A B")
-    assert fp(Kind.A) != fp(Kind.B)
+    Kind, Other = enum.Enum("Kind", "A B"), enum.Enum("Other", "A B")
+    assert fp(Kind.A) != fp(Kind.B) and fp(Kind.A) != fp(Other.A)
     f = gebc.prover.prove
 
     def variant(defaults: tuple, kwdefaults: dict):
