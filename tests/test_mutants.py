@@ -80,6 +80,27 @@ def test_extreme_operands_raise_no_floating_point_warnings():
         assert e.hi == np.inf
         I.sin(Interval(np.inf))
         I.log(Interval(0.0, 1.0))
+        I.sub(inf, inf)                          # inf - inf (x_sub 4)
+
+
+def test_interval_entry_points_that_run_i_left_untested():
+    """Mutation run I (intervals, seed 3): mpmath constants (x__const_scalar 70), an integer
+    upper end (Interval.__init__ 13), a number plus an interval (__radd__ 4), asin wholly outside
+    [-1, 1] (x_asin 36: nan at BOTH ends, or a probe could read a finite upper end as proven)."""
+    import mpmath
+
+    tenth = I.const(mpmath.mpf(0.1))  # the mpf of a float is exact: a point
+    assert tenth.lo == tenth.hi == 0.1
+    with mpmath.workdps(30):  # a third to 100 bits: no float, so one ulp wide around it
+        third_exact = mpmath.mpf(1) / 3
+        third = I.const(third_exact)
+        assert third.lo < third.hi and mpmath.mpf(float(third.lo)) < third_exact < mpmath.mpf(float(third.hi))
+    x = Interval(np.array([0.5]), np.array([1]))
+    assert x.hi.dtype == np.float64 and x.lo.dtype == np.float64
+    y = 1 + Interval(2.0)
+    assert isinstance(y, Interval) and y.lo <= 3.0 <= y.hi and y.hi - y.lo < 1e-15
+    out = I.asin(Interval(np.array([1.5, -3.0]), np.array([2.0, -2.0])))
+    assert np.all(np.isnan(out.lo)) and np.all(np.isnan(out.hi))
 
 
 # ------------------------------------------------------------------------------------------
