@@ -144,6 +144,10 @@ def _configure(tree: Path, module: str, timeout: float) -> None:
 def _mutmut(tree: Path, args: list[str], jobs: int, log: Path) -> int:
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tree / "mutants" / "src"), *filter(None, [os.environ.get("PYTHONPATH")])])}
     env.pop("MUTANT_UNDER_TEST", None)
+    # no compiled-condition cache: mutmut switches mutants with an environment variable inside ONE
+    # mutated source, so the cache's key (the source) is the same for every mutant, and an entry
+    # compiled without the mutant would hide a mutant of the compiler (run J found it)
+    env["GEBC_CACHE"] = "0"
     with open(log, "ab") as out:
         return subprocess.run([sys.executable, "-m", "mutmut", *args[:1], *(["--max-children", str(jobs)] if args[0] == "run" else []), *args[1:]],
                               cwd=tree, env=env, stdout=out, stderr=subprocess.STDOUT).returncode
