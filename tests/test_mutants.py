@@ -318,3 +318,20 @@ def test_region_errors_name_the_bound():
     with pytest.raises(InputError) as err:
         Region(0.0, 0.1, float("nan"), 1.0)
     assert err.value.field == "region.omega[0]"
+
+
+def test_a_true_generic_region_that_needs_the_local_search_stays_verified(generic_condition, monkeypatch):
+    """x__local_search 51 (run J: ``hi < 0 and ...`` as ``or``): the local search that ends a
+    generic proof (here after 9 batches) took any descended point as a counterexample. A Refuted
+    without a negative enclosure is now an internal error, never an answer."""
+    import gebc.prover as prover_module
+    from gebc.prover import Region, Status, Witness, prove
+
+    cond, rc = generic_condition.conditions, generic_condition
+    region = Region(0.2, 0.203, 0.0, 1.0)
+    proof = prove(cond, region, 0.05, compiled=rc, keep_leaves=False, max_boxes=100_000)
+    assert proof.status is Status.VERIFIED and proof.statistics.batches > 1
+    fake = Witness(0.2, (1.0, 0.0, 0.0), (0.0, 0.0, 0.5), (0.2, 0.0, 0.0, 0.5, 0.0, 0.0), (0.1, 0.2))  # y in [0.1, 0.2]: no violation
+    monkeypatch.setattr(prover_module, "_local_search", lambda *a, **k: fake)
+    with pytest.raises(RuntimeError, match="without a witness whose enclosure is negative"):
+        prove(cond, region, 0.05, compiled=rc, keep_leaves=False, max_boxes=100_000)

@@ -747,6 +747,8 @@ def prove(
     mode = "quadratic" if isinstance(cond, QuadraticCondition) else "generic"
 
     def finish(status: Status, message: str, witness: Witness | None = None) -> Proof:
+        if status is Status.REFUTED and not (witness is not None and witness.value[1] < 0):  # never claim what is not proven
+            raise RuntimeError(f"internal error: a refutation ({message}) without a witness whose enclosure is negative: {witness}")
         stats.seconds = time.perf_counter() - start
         if keep_leaves and leaves:
             l_lo, l_hi = np.concatenate([l[0] for l in leaves]), np.concatenate([l[1] for l in leaves])
