@@ -329,8 +329,9 @@ def test_a_true_generic_region_that_needs_the_local_search_stays_verified(generi
 
     cond, rc = generic_condition.conditions, generic_condition
     region = Region(0.2, 0.203, 0.0, 1.0)
-    proof = prove(cond, region, 0.05, compiled=rc, keep_leaves=False, max_boxes=100_000)
+    proof = prove(cond, region, 0.05, compiled=rc, max_boxes=100_000)  # leaves kept (x_prove 157: a generic leaf has no multiplier)
     assert proof.status is Status.VERIFIED and proof.statistics.batches > 1
+    assert len(proof.leaves_lo) > 0 and proof.leaves_mu is None
     fake = Witness(0.2, (1.0, 0.0, 0.0), (0.0, 0.0, 0.5), (0.2, 0.0, 0.0, 0.5, 0.0, 0.0), (0.1, 0.2))  # y in [0.1, 0.2]: no violation
     monkeypatch.setattr(prover_module, "_local_search", lambda *a, **k: fake)
     with pytest.raises(RuntimeError, match="without a witness whose enclosure is negative"):
