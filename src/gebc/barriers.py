@@ -32,7 +32,7 @@ from typing import Any, Callable, ClassVar, Sequence
 import numpy as np
 
 from .errors import InputError
-from .lazy import sympy as sp
+from .lazy import deferred_attributes, sympy as sp
 from .model import GebcGains, RootChoice, check_gains, exact, finite_number, finite_vector
 
 @cache
@@ -43,10 +43,7 @@ def rotation_symbols() -> Any:
     return sp.Matrix(3, 3, lambda i, j: sp.Symbol(f"R{i + 1}{j + 1}", real=True))
 
 
-def __getattr__(name: str) -> Any:
-    if name == "R_SYMBOLS":
-        return rotation_symbols()
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__ = deferred_attributes(__name__, ("R_SYMBOLS",), lambda: {"R_SYMBOLS": rotation_symbols()})
 
 BARRIER_KINDS = ("attitude_cone", "tilt", "pointing", "keep_out", "custom")
 

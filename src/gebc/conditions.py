@@ -12,7 +12,7 @@ from functools import cache, cached_property
 from typing import TYPE_CHECKING, Any, Literal
 
 from .controllers import Controller
-from .lazy import sympy as sp
+from .lazy import deferred_attributes, sympy as sp
 from .model import AttitudeSystem, Barrier
 
 if TYPE_CHECKING:
@@ -39,10 +39,7 @@ def symbol_table() -> dict[str, Any]:
             "COMMAND": sp.Matrix(sp.symbols("u1:4", real=True)), "DISTURBANCE": sp.Matrix(sp.symbols("d1:4", real=True))}
 
 
-def __getattr__(name: str) -> Any:
-    if name in SYMBOL_NAMES:
-        return symbol_table()[name]
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__ = deferred_attributes(__name__, SYMBOL_NAMES, symbol_table)
 
 
 def hat(v: sp.Matrix) -> sp.Matrix:

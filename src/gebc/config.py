@@ -61,8 +61,6 @@ class Scenario:
 
     def barrier_named(self, name: str | None) -> Any:
         """The barrier called ``name`` ([[barriers]] name, or its kind); ``None``: the only one."""
-        if name is None and len(self.barriers) == 1:
-            return self.barrier
         from .barriers import intersection_names
 
         names = intersection_names(self.barriers)
@@ -307,14 +305,14 @@ def scenario_from_dict(data: dict, path: str | None = None) -> Scenario:
 def _barriers(t: dict) -> list:
     """[barrier] (the paper's cone) or [[barriers]] (families of gebc.barriers; several: the
     safe set is their intersection)."""
+    from .barriers import AttitudeCone, barrier_from_dict, intersection_names
+
     if ("barrier" in t) == ("barriers" in t):
         raise InputError("barrier", "give exactly one of [barrier] (the paper's cone) or [[barriers]] (any family, several for an intersection)")
     if "barrier" in t:
         b = _table(t["barrier"], "barrier", _BARRIER, {"D", "lambda1", "lambda2"})
         return [Barrier(_number(b["D"], "barrier.D"), _number(b["lambda1"], "barrier.lambda1"), _number(b["lambda2"], "barrier.lambda2"),
                         _string(b.get("cap_mu1", "larger"), "barrier.cap_mu1", ("larger", "smaller", "paper")))]
-    from .barriers import AttitudeCone, barrier_from_dict, intersection_names
-
     items = t["barriers"]
     if not isinstance(items, list) or not items:
         raise InputError("barriers", "expected at least one [[barriers]] table")

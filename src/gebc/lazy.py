@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import importlib
 import types
-from typing import Any
+from typing import Any, Callable, Collection, Mapping
 
 
 class DeferredModule(types.ModuleType):
@@ -28,6 +28,19 @@ class DeferredModule(types.ModuleType):
 
     def __repr__(self) -> str:
         return f"<deferred module {self.__name__!r}>"
+
+
+def deferred_attributes(module: str, names: Collection[str], table: Callable[[], Mapping[str, Any]]) -> Callable[[str], Any]:
+    """A module ``__getattr__`` (PEP 562) serving ``names`` from ``table()``, built at the first
+    such access (module-level SymPy symbols that importing the module must not create); any other
+    name raises AttributeError without building it."""
+
+    def __getattr__(name: str) -> Any:
+        if name in names:
+            return table()[name]
+        raise AttributeError(f"module {module!r} has no attribute {name!r}")
+
+    return __getattr__
 
 
 sympy: Any = DeferredModule("sympy")

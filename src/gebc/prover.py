@@ -37,7 +37,7 @@ from .conditions import CONDITION_NAMES
 from .errors import InputError
 from .evaluators import FLOATS, Program, kernel_module, kernel_run
 from .intervals import Interval
-from .lazy import sympy as sp
+from .lazy import deferred_attributes, sympy as sp
 from .model import finite_number
 
 if TYPE_CHECKING:
@@ -59,10 +59,7 @@ def chart_symbols() -> dict[str, Any]:
             "GENERIC_VARIABLES": (t, p, a, r, pw, aw)}
 
 
-def __getattr__(name: str) -> Any:
-    if name in CHART_SYMBOL_NAMES:
-        return chart_symbols()[name]
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__ = deferred_attributes(__name__, CHART_SYMBOL_NAMES, chart_symbols)
 
 
 def _box_symbols() -> tuple[Any, Any, Any]:
